@@ -1,0 +1,190 @@
+"""Fixed-point estimation from uncontrolled data and the region D (Sec. II, Eq. 2–5)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .systems import ControlledMap, GumowskiMira
+
+__all__ = ["BoxRegion", "RegionEstimate", "collect_near_fixed_states", "estimate_fixed_points",
+           "cluster_states"]
+
+_NORMS = {1: 1, 2: 2, np.inf: np.inf, "inf": np.inf}
+
+
+def _check_norm(p):
+    if p not in _NORMS:
+        raise ValueError(f"p must be 1, 2 or inf (the l_p norm of Eq. 2); got {p!r}")
+    return _NORMS[p]
+
+
+@dataclass(frozen=True)
+class BoxRegion:
+    """The region D, a box ``low <= x <= high`` centred on the estimated fixed point (Sec. II).
+
+    The coordinate transform of Eq. (4)–(5) is ``phi(x) = x - center`` inside D and ``s_out``
+    outside; :meth:`phi` returns it as a pair ``(s, inside)`` where ``s`` is only meaningful where
+    ``inside`` is True (``s_out`` is the flag, not a point of R^n).
+    """
+
+    center: tuple
+    low: tuple
+    high: tuple
+
+    @classmethod
+    def around(cls, center, half_width) -> "BoxRegion":
+        """``D = {x : ||x - center||_inf <= half_width}`` (Fig. 1: half-width 1)."""
+        center = np.asarray(center, dtype=float).ravel()
+        half = np.broadcast_to(np.asarray(half_width, dtype=float), center.shape)
+        if not np.all(np.isfinite(center)):
+            raise ValueError(f"the centre of D must be finite; got {center.tolist()}")
+        if not np.all(np.isfinite(half)) or np.any(half <= 0):
+            raise ValueError(f"the half-width of D must be positive and finite; got {half.tolist()}")
+        return cls(tuple(center.tolist()), tuple((center - half).tolist()), tuple((center + half).tolist()))
+
+    @property
+    def dim(self) -> int:
+        return len(self.center)
+
+    @property
+    def half_width(self) -> np.ndarray:
+        return self._half.copy()
+
+    def __post_init__(self):
+        # Arrays cached once: contains() and phi() run at every step of every behaviour.
+        object.__setattr__(self, "_center", np.asarray(self.center, dtype=float))
+        object.__setattr__(self, "_half", (np.asarray(self.high, dtype=float) - np.asarray(self.low, dtype=float)) / 2.0)
+        object.__setattr__(self, "_mid", (np.asarray(self.high, dtype=float) + np.asarray(self.low, dtype=float)) / 2.0)
+
+    def contains(self, x) -> np.ndarray:
+        """Boolean mask of shape (...,) for states ``x`` of shape (..., n). Non-finite states are outside."""
+        return np.logical_and.reduce(np.abs(np.asarray(x, dtype=float) - self._mid) <= self._half, axis=-1)
+
+    def phi(self, x):
+        """Eq. (5): ``(s, inside)`` with ``s = x - x_hat_f`` (zeros where ``x`` is outside D)."""
+        x = np.asarray(x, dtype=float)
+        inside = self.contains(x)
+        s = x - self._center
+        s[~inside] = 0.0
+        return s, inside
+
+    def to_dict(self) -> dict:
+        return {"center": list(self.center), "low": list(self.low), "high": list(self.high)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BoxRegion":
+        try:
+            return cls(tuple(map(float, data["center"])), tuple(map(float, data["low"])),
+                       tuple(map(float, data["high"])))
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"a region needs numeric 'center', 'low' and 'high'; got {data!r}") from error
+
+
+class RegionEstimate(NamedTuple):
+    """What :func:`estimate_fixed_points` found (Eq. 2–3)."""
+
+    samples: np.ndarray        #: kept states x_bar^(l), shape (L, n)
+    cluster_labels: np.ndarray #: cluster of each sample, shape (L,)
+    cluster_means: np.ndarray  #: one estimate x_hat_f per cluster, most populous first, shape (C, n)
+    cluster_sizes: np.ndarray  #: samples per cluster, shape (C,)
+    n_observed: int            #: uncontrolled state updates observed
+
+    @property
+    def fixed_point(self) -> np.ndarray:
+        """The estimate of the most populous cluster (Eq. 3)."""
+        return self.cluster_means[0]
+
+    def nearest_cluster(self, guess) -> np.ndarray:
+        """The cluster mean closest to ``guess``, for a caller who knows which fixed point it wants."""
+        d = np.linalg.norm(self.cluster_means - np.asarray(guess, dtype=float), axis=1)
+        return self.cluster_means[int(np.argmin(d))]
+
+
+def collect_near_fixed_states(system: ControlledMap, *, n_initial: int, n_steps: int, eps: float,
+                              p=1, rng: np.random.Generator, init_low, init_high,
+                              chunk: int = 16384) -> np.ndarray:
+    """Observe uncontrolled behaviours and keep states with ``||x_{k+1} - x_k||_p < eps`` (Eq. 2).
+
+    ``n_initial`` initial states are drawn uniformly in the box ``[init_low, init_high]`` and each
+    is iterated ``n_steps`` times with ``u = 0``. Returns the kept states, shape (L, n).
+    """
+    norm = _check_norm(p)
+    if not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps must be a positive number; got {eps!r}")
+    if int(n_initial) < 1 or int(n_steps) < 1:
+        raise ValueError(f"n_initial and n_steps must be at least 1; got {n_initial!r}, {n_steps!r}")
+    low = np.asarray(init_low, dtype=float)
+    high = np.asarray(init_high, dtype=float)
+    x0 = rng.uniform(low, high, size=(int(n_initial), system.state_dim))
+    kept: list[np.ndarray] = []
+    fast = isinstance(system, GumowskiMira) and norm == 1
+    for start in range(0, len(x0), chunk):
+        block = x0[start:start + chunk]
+        if fast:
+            kept.extend(_collect_fast(system, block, int(n_steps), eps))
+            continue
+        x = block
+        for _ in range(int(n_steps)):
+            x_next = system.step(x)
+            keep = np.linalg.norm(x_next - x, ord=norm, axis=1) < eps
+            if keep.any():
+                kept.append(x[keep])
+            x = x_next
+    return np.concatenate(kept) if kept else np.empty((0, system.state_dim))
+
+
+def _collect_fast(system: GumowskiMira, block: np.ndarray, n_steps: int, eps: float) -> list:
+    """The l_1 test of Eq. (2) on the in-place iteration (same result, a few times faster)."""
+    kept = []
+    distance = np.empty(len(block))
+    scratch = np.empty(len(block))
+
+    def on_step(x, y, x_next, y_next):
+        np.subtract(x_next, x, out=distance)
+        np.abs(distance, out=distance)
+        np.subtract(y_next, y, out=scratch)
+        np.abs(scratch, out=scratch)
+        distance.__iadd__(scratch)
+        keep = distance < eps
+        if keep.any():
+            kept.append(np.stack([x[keep], y[keep]], axis=1))
+
+    system.iterate_uncontrolled(block[:, 0].copy(), block[:, 1].copy(), n_steps, on_step)
+    return kept
+
+
+def cluster_states(samples: np.ndarray, link_distance: float):
+    """Single-linkage clusters of the kept states: states closer than ``link_distance`` (chained)
+    share a cluster (Sec. II: "we calculate clusters of the sampled data corresponding to the
+    fixed points"). Returns ``(labels, means, sizes)`` ordered by decreasing size."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    if len(samples) == 0:
+        raise ValueError("no state satisfied Eq. (2); observe longer or raise eps")
+    if len(samples) == 1:
+        labels = np.zeros(1, dtype=int)
+    else:
+        labels = fcluster(linkage(samples, method="single"), t=link_distance, criterion="distance") - 1
+    sizes = np.bincount(labels)
+    order = np.argsort(-sizes, kind="stable")
+    relabel = np.empty_like(order)
+    relabel[order] = np.arange(len(order))
+    labels = relabel[labels]
+    means = np.stack([samples[labels == c].mean(axis=0) for c in range(len(order))])
+    return labels, means, sizes[order]
+
+
+def estimate_fixed_points(system: ControlledMap, *, n_initial: int = 20000, n_steps: int = 4000,
+                          eps: float = 0.02, p=1, seed: int = 0, init_low=(-3.0, -3.0),
+                          init_high=(3.0, 3.0), link_distance: float = 0.3) -> RegionEstimate:
+    """Sec. II: keep near-stationary uncontrolled states (Eq. 2), cluster them and average each
+    cluster (Eq. 3). Defaults: the paper's ``eps = 0.02``, ``p = 1``; the amount of data, the
+    initial box and the clustering distance are not in the paper (our choices: 8·10^7 updates gave
+    a few hundred kept states; [-3, 3]^2 lies in the attractor's basin)."""
+    rng = np.random.default_rng(seed)
+    samples = collect_near_fixed_states(system, n_initial=n_initial, n_steps=n_steps, eps=eps, p=p,
+                                        rng=rng, init_low=init_low, init_high=init_high)
+    labels, means, sizes = cluster_states(samples, link_distance)
+    return RegionEstimate(samples, labels, means, sizes, int(n_initial) * int(n_steps))

@@ -1,0 +1,229 @@
+"""Algorithm 1 (continuous deep Q-learning for chaos control) for E learners in lock-step."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .buffer import Batch, ReplayBuffers
+from .config import Config
+from .evaluate import PAPER_START, closed_loop_metrics, grid_over_region, random_starts, rollout
+from .network import NAFEnsemble
+from .noise import ou_paths
+from .task import Task, make_task
+
+__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS"]
+
+#: Per-behaviour records, each an array of shape (M, E).
+HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
+                "final_distance_to_estimate", "final_distance_to_true_fixed_point", "steady_abs_u",
+                "max_value", "max_P", "td_loss")
+
+
+class LearnerStreams:
+    """Independent random streams of one learner, all spawned from its seed: network initialisation,
+    starts, exploration noise, replay sampling and evaluation starts. Nothing a learner draws
+    depends on another learner, so learner i's run does not depend on E."""
+
+    NAMES = ("init", "start", "noise", "replay", "eval")
+
+    def __init__(self, seed: int):
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"a seed must be a non-negative integer; got {seed!r}")
+        self.seed = int(seed)
+        children = np.random.SeedSequence(self.seed).spawn(len(self.NAMES))
+        for name, child in zip(self.NAMES, children):
+            setattr(self, name, np.random.Generator(np.random.PCG64(child)))
+
+
+class BatchedAdam:
+    """Adam (Kingma & Ba) on stacked per-learner weights, with a per-learner step count and a mask:
+    a learner that does not update this round keeps its weights *and* its moments unchanged."""
+
+    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = torch.zeros(self.params[0].shape[0], dtype=torch.float64, device=self.params[0].device)
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[torch.Tensor], active: torch.Tensor) -> None:
+        beta1, beta2 = self.betas
+        self.steps += active.to(self.steps.dtype)
+        t = self.steps.clamp(min=1)
+        correction1 = (1 - beta1 ** t).to(self.params[0].dtype)
+        correction2 = (1 - beta2 ** t).to(self.params[0].dtype)
+        for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq):
+            mask = active.view(-1, *([1] * (p.dim() - 1)))
+            shape = (-1, *([1] * (p.dim() - 1)))
+            m.copy_(torch.where(mask, beta1 * m + (1 - beta1) * g, m))
+            v.copy_(torch.where(mask, beta2 * v + (1 - beta2) * g * g, v))
+            update = (m / correction1.view(shape)) / ((v / correction2.view(shape)).sqrt() + self.eps)
+            p.sub_(torch.where(mask, self.lr * update, torch.zeros_like(update)))
+
+
+def td_targets(reward: torch.Tensor, next_value: torch.Tensor, terminal: torch.Tensor, gamma: float,
+               clip: float | None = None) -> torch.Tensor:
+    """Algorithm 1 line 12: ``t = r + gamma V(s'; theta_minus)``, or ``t = r`` where ``s' = s_out``
+    (so ``V(s_out) = 0``); optionally clipped to ``<= clip`` (ours, not the paper's)."""
+    target = reward + gamma * torch.where(terminal, torch.zeros_like(next_value), next_value)
+    return target if clip is None else target.clamp(max=clip)
+
+
+@dataclass
+class TrainingResult:
+    """What :func:`train` returns."""
+
+    config: Config
+    seeds: list
+    task: Task
+    network: NAFEnsemble
+    history: dict               #: name → array (M, E), see HISTORY_KEYS
+    final: dict                 #: name → array (E,), greedy metrics after the last behaviour
+    wall_time_s: float
+    bias: np.ndarray = field(default=None)  #: (E, m) input offset removed by the ``bias-removal`` method
+    fixed_point_estimates: np.ndarray = field(default=None)  #: (E, n) closed-loop estimates (bias-removal)
+
+
+class _Learners:
+    """The state of E learners that Algorithm 1 updates: networks, targets, optimiser, buffers."""
+
+    def __init__(self, config: Config, task: Task, streams: Sequence[LearnerStreams]):
+        self.config, self.task, self.streams = config, task, list(streams)
+        n, m = task.system.state_dim, task.system.input_dim
+        self.network = NAFEnsemble([s.init for s in streams], n, m, config.hidden, config.mu_scale, config.device)
+        self.target = self.network.clone_params()                       # line 3
+        self.optimiser = BatchedAdam(self.network.params, config.learning_rate)
+        self.buffers = ReplayBuffers(len(streams), config.buffer_size, n, m)  # line 1
+        self.device = self.network.device
+
+    def _tensor(self, array: np.ndarray, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(array, dtype=dtype, device=self.device)
+
+    def update(self) -> float:
+        """Lines 11–14 for every learner whose buffer holds ``learning_starts`` transitions."""
+        config = self.config
+        batch: Batch = self.buffers.sample([s.replay for s in self.streams], config.batch_size)
+        active = self._tensor(self.buffers.size >= config.learning_starts, torch.bool)
+        if not bool(active.any()):
+            return float("nan")
+        s, u, s_next = self._tensor(batch.s), self._tensor(batch.u), self._tensor(batch.s_next)
+        r, terminal = self._tensor(batch.r), self._tensor(batch.terminal, torch.bool)
+        with torch.no_grad():
+            next_value = self.network.forward(s_next, self.target).value
+            target = td_targets(r, next_value, terminal, config.gamma, config.td_target_clip)
+        q = self.network.forward(s).q_value(u)
+        loss_per_learner = ((q - target) ** 2).mean(dim=1)
+        loss = (loss_per_learner * active).sum()
+        grads = torch.autograd.grad(loss, self.network.params)
+        self.optimiser.step(grads, active)                               # line 13
+        with torch.no_grad():                                            # line 14, Eq. (13)
+            for theta, theta_minus in zip(self.network.params, self.target):
+                mask = active.view(-1, *([1] * (theta.dim() - 1)))
+                theta_minus.copy_(torch.where(mask, config.beta * theta + (1 - config.beta) * theta_minus,
+                                              theta_minus))
+        self.network.weights_changed()
+        return float(loss_per_learner.detach()[active].mean())
+
+    def behaviour(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Lines 6–29: one behaviour of K transitions for every learner. Returns the summed reward
+        and the count of stored transitions per learner, and the mean TD loss of its updates."""
+        config, (system, region, reward, _) = self.config, self.task
+        K, kp = config.steps_per_behaviour, config.update_interval
+        x = random_starts(system, [s.start for s in self.streams], 1, config.init_low, config.init_high,
+                          config.start_burn_in)[:, 0]                    # line 6
+        delta = ou_paths([s.noise for s in self.streams], K, system.input_dim,
+                         config.ou_theta, config.ou_sigma)                # line 7
+        E = len(self.streams)
+        reward_sum, stored, losses = np.zeros(E), np.zeros(E, dtype=np.int64), []
+        s, inside = region.phi(x)                                        # lines 17–18
+        for k in range(K):                                               # line 8
+            if k % kp == 0:                                              # line 9
+                for _ in range(config.updates_per_round):                # line 10
+                    losses.append(self.update())
+            u = self.network.act(s) + delta[k]                           # line 19
+            u[~inside] = 0.0                                             # line 27: no input outside D
+            x_next = system.step(x, u)                                   # lines 20–21
+            s_next, inside_next = region.phi(x_next)                     # line 22
+            r = reward(s, u, s_next, inside_next)                        # line 23
+            self.buffers.add(inside, s, u, r, s_next, ~inside_next)      # line 24
+            reward_sum[inside] += r[inside]
+            stored += inside
+            x, s, inside = x_next, s_next, inside_next                   # line 29
+        if not np.all(np.isfinite(x)):
+            raise FloatingPointError("a behaviour produced a non-finite state; the map diverged")
+        finite = [value for value in losses if np.isfinite(value)]
+        return reward_sum, stored, float(np.mean(finite)) if finite else float("nan")
+
+    def greedy_metrics(self, count: int, generators, with_paper_start: bool = False) -> dict:
+        """Greedy behaviours from ``count`` random starts per learner, plus value-function extremes."""
+        config, (system, region, reward, _) = self.config, self.task
+        starts = random_starts(system, generators, count, config.init_low, config.init_high, config.start_burn_in)
+        result = rollout(system, region, reward, self.network.act, starts, config.steps_per_behaviour)
+        metrics = closed_loop_metrics(result, region, _true_points(system))
+        grid = grid_over_region(region, config.eval_grid)
+        heads = self.network.evaluate(np.broadcast_to(grid, (len(self.streams), *grid.shape)))
+        metrics["max_value"] = heads["value"].max(axis=1)
+        metrics["max_P"] = np.linalg.eigvalsh(heads["P"]).max(axis=(1, 2))
+        if with_paper_start and system.state_dim == 2:
+            paper = rollout(system, region, reward, self.network.act,
+                            np.broadcast_to(PAPER_START, (len(self.streams), 1, 2)), config.steps_per_behaviour)
+            metrics["paper_start_final_state"] = paper.final_state[:, 0]
+            metrics["paper_start_final_input"] = paper.final_input[:, 0, :]
+        return metrics
+
+
+def _true_points(system):
+    try:
+        return system.true_fixed_points()
+    except NotImplementedError:
+        return None
+
+
+def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task | None = None,
+          progress: bool = True) -> TrainingResult:
+    """Algorithm 1 for ``len(seeds)`` independent learners stepped together.
+
+    Each learner has its own network, target network, optimiser state, replay buffer, exploration
+    noise, system state and random streams (:class:`LearnerStreams`); E = 1 is the ordinary run.
+    After every behaviour the learners are evaluated greedily from ``config.eval_starts`` fresh
+    random starts: ``history["learning_curve"]`` is the mean immediate reward of Eq. (6) over the
+    transitions of those greedy behaviours that start in D (our reading of Fig. 6: "the mean of the
+    immediate rewards obtained within 10800 transitions after each learning episode");
+    ``history["training_reward"]`` is the other reading, the mean reward of the transitions stored
+    during the exploring behaviour itself.
+    """
+    if len(seeds) == 0:
+        raise ValueError("train needs at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct; got {list(seeds)}")
+    started = time.perf_counter()
+    task = task if task is not None else make_task(config)                 # line 4
+    streams = [LearnerStreams(seed) for seed in seeds]
+    learners = _Learners(config, task, streams)                             # lines 1–3
+    history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
+    bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
+    for episode in bar:                                                     # line 5
+        reward_sum, stored, loss = learners.behaviour()
+        history["training_reward"][episode] = np.where(stored > 0, reward_sum / np.maximum(stored, 1), np.nan)
+        history["training_transitions"][episode] = stored
+        history["td_loss"][episode] = loss
+        metrics = learners.greedy_metrics(config.eval_starts, [s.eval for s in streams])
+        history["learning_curve"][episode] = metrics["mean_reward"]
+        for key in ("capture_fraction", "final_distance_to_estimate", "final_distance_to_true_fixed_point",
+                    "steady_abs_u", "max_value", "max_P"):
+            if key in metrics:
+                history[key][episode] = metrics[key]
+        bar.set_postfix(capture=f"{np.nanmean(metrics['capture_fraction']):.2f}",
+                        reward=f"{np.nanmean(metrics['mean_reward']):.4f}")
+    final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
+    result = TrainingResult(config, [int(s) for s in seeds], task, learners.network, history, final,
+                            time.perf_counter() - started)
+    if config.method == "bias-removal":
+        from .improvement import remove_bias
+        remove_bias(result, progress=progress)
+    return result
