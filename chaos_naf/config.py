@@ -111,7 +111,9 @@ class Config:
     """Training method, one of :data:`METHODS` (``paper``: the published Algorithm 1)."""
     probe_offsets: tuple = (-0.05, 0.05, -0.1, 0.1)
     """``bias-removal`` only: constant input offsets of the closed-loop fixed-point probe."""
-    probe_steps: int = 2000
+    probe_spacings: tuple = (0.01, 0.001)
+    """``bias-removal`` only: spacing of the re-probes around the current estimate, one stage each."""
+    probe_steps: int = 10000
     """``bias-removal`` only: steps each probe is allowed to settle."""
 
     device: str = "cpu"
@@ -164,7 +166,7 @@ class Config:
         data = dict(data)
         if data.get("p") == "inf":
             data["p"] = np.inf
-        for name in ("hidden", "init_low", "init_high", "probe_offsets"):
+        for name in ("hidden", "init_low", "init_high", "probe_offsets", "probe_spacings"):
             if name in data and data[name] is not None:
                 data[name] = tuple(data[name])
         known = {f.name for f in dataclasses.fields(cls)}

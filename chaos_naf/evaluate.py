@@ -89,7 +89,8 @@ def closed_loop_metrics(result: Rollout, region: BoxRegion, true_fixed_points: n
     captured = region.contains(result.final_state)
     count = captured.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_reward = result.reward_sum.sum(axis=1) / np.maximum(result.transitions.sum(axis=1), 1)
+        total = result.transitions.sum(axis=1)
+        mean_reward = np.where(total > 0, result.reward_sum.sum(axis=1) / np.maximum(total, 1), np.nan)
 
         def over_captured(values):
             return np.where(count > 0, np.where(captured, values, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan)

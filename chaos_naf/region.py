@@ -55,12 +55,16 @@ class BoxRegion:
     def __post_init__(self):
         # Arrays cached once: contains() and phi() run at every step of every behaviour.
         object.__setattr__(self, "_center", np.asarray(self.center, dtype=float))
-        object.__setattr__(self, "_half", (np.asarray(self.high, dtype=float) - np.asarray(self.low, dtype=float)) / 2.0)
-        object.__setattr__(self, "_mid", (np.asarray(self.high, dtype=float) + np.asarray(self.low, dtype=float)) / 2.0)
+        object.__setattr__(self, "_low", np.asarray(self.low, dtype=float))
+        object.__setattr__(self, "_high", np.asarray(self.high, dtype=float))
+        object.__setattr__(self, "_half", (self._high - self._low) / 2.0)
 
     def contains(self, x) -> np.ndarray:
         """Boolean mask of shape (...,) for states ``x`` of shape (..., n). Non-finite states are outside."""
-        return np.logical_and.reduce(np.abs(np.asarray(x, dtype=float) - self._mid) <= self._half, axis=-1)
+        # Compare with low and high themselves: |x - mid| <= half rounds the boundary of D (which
+        # belongs to D) outside for about a third of boxes. NaN compares False, so it is outside.
+        x = np.asarray(x, dtype=float)
+        return np.logical_and.reduce((x >= self._low) & (x <= self._high), axis=-1)
 
     def phi(self, x):
         """Eq. (5): ``(s, inside)`` with ``s = x - x_hat_f`` (zeros where ``x`` is outside D)."""

@@ -104,13 +104,16 @@ class _Learners:
     def _tensor(self, array: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(array, dtype=dtype, device=self.device)
 
-    def update(self) -> float:
-        """Lines 11–14 for every learner whose buffer holds ``learning_starts`` transitions."""
+    def update(self) -> np.ndarray:
+        """Lines 11–14 for every learner whose buffer holds ``learning_starts`` transitions.
+        Returns each learner's TD loss (NaN for learners that did not update)."""
         config = self.config
         batch: Batch = self.buffers.sample([s.replay for s in self.streams], config.batch_size)
-        active = self._tensor(self.buffers.size >= config.learning_starts, torch.bool)
-        if not bool(active.any()):
-            return float("nan")
+        active_learners = self.buffers.size >= config.learning_starts
+        losses = np.full(len(self.streams), np.nan)
+        if not active_learners.any():
+            return losses
+        active = self._tensor(active_learners, torch.bool)
         s, u, s_next = self._tensor(batch.s), self._tensor(batch.u), self._tensor(batch.s_next)
         r, terminal = self._tensor(batch.r), self._tensor(batch.terminal, torch.bool)
         with torch.no_grad():
@@ -127,9 +130,10 @@ class _Learners:
                 theta_minus.copy_(torch.where(mask, config.beta * theta + (1 - config.beta) * theta_minus,
                                               theta_minus))
         self.network.weights_changed()
-        return float(loss_per_learner.detach()[active].mean())
+        losses[active_learners] = loss_per_learner.detach().cpu().numpy()[active_learners]
+        return losses
 
-    def behaviour(self) -> tuple[np.ndarray, np.ndarray, float]:
+    def behaviour(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Lines 6–29: one behaviour of K transitions for every learner. Returns the summed reward
         and the count of stored transitions per learner, and the mean TD loss of its updates."""
         config, (system, region, reward, _) = self.config, self.task
@@ -156,8 +160,11 @@ class _Learners:
             x, s, inside = x_next, s_next, inside_next                   # line 29
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("a behaviour produced a non-finite state; the map diverged")
-        finite = [value for value in losses if np.isfinite(value)]
-        return reward_sum, stored, float(np.mean(finite)) if finite else float("nan")
+        losses = np.stack(losses)
+        updated = np.isfinite(losses)
+        mean_loss = np.where(updated.any(axis=0),
+                             np.where(updated, losses, 0.0).sum(axis=0) / np.maximum(updated.sum(axis=0), 1), np.nan)
+        return reward_sum, stored, mean_loss
 
     def greedy_metrics(self, count: int, generators, with_paper_start: bool = False) -> dict:
         """Greedy behaviours from ``count`` random starts per learner, plus value-function extremes."""
@@ -202,8 +209,8 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct; got {list(seeds)}")
     started = time.perf_counter()
-    task = task if task is not None else make_task(config)                 # line 4
     streams = [LearnerStreams(seed) for seed in seeds]
+    task = task if task is not None else make_task(config)                 # line 4
     learners = _Learners(config, task, streams)                             # lines 1–3
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
     bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)

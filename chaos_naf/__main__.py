@@ -1,0 +1,7 @@
+"""``python -m chaos_naf``: the ``chaos-naf`` command line (see :mod:`chaos_naf.cli`)."""
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

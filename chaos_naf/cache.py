@@ -1,0 +1,91 @@
+"""A result cache for the book: chapters that need the same trained learners compute them once.
+
+The key hashes the configuration, the seeds, the versions of numpy and torch and the source of
+every module of this package, so a cached result never outlives the code or configuration that
+made it. Entries are single ``.npz`` files written atomically.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from . import __version__
+from .config import Config
+from .network import NAFEnsemble
+from .region import BoxRegion
+from .task import make_task
+from .trainer import TrainingResult, train
+
+__all__ = ["cache_key", "cached_train"]
+
+
+def _source_digest() -> str:
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def cache_key(config: Config, seeds: Sequence[int]) -> str:
+    """The hash that names a cached training result."""
+    text = json.dumps({"config": config.fingerprint(), "seeds": [int(s) for s in seeds],
+                       "numpy": np.__version__, "torch": torch.__version__, "version": __version__,
+                       "source": _source_digest()}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def cached_train(config: Config, seeds: Sequence[int], cache_dir: str | os.PathLike = "_cache",
+                 progress: bool = True) -> TrainingResult:
+    """:func:`~chaos_naf.trainer.train`, or its stored result when the same key was computed before."""
+    path = Path(cache_dir) / f"train-{cache_key(config, seeds)}.npz"
+    if path.exists():
+        return _load(path, config)
+    result = train(config, seeds, progress=progress)
+    _save(result, path)
+    return result
+
+
+def _save(result: TrainingResult, path: Path) -> None:
+    arrays = {f"history/{k}": v for k, v in result.history.items()}
+    arrays.update({f"final/{k}": np.asarray(v) for k, v in result.final.items()})
+    arrays.update({f"param/{i}": p.detach().cpu().numpy() for i, p in enumerate(result.network.params)})
+    if result.bias is not None:
+        arrays["bias"] = result.bias
+        arrays["fixed_point_estimates"] = result.fixed_point_estimates
+    meta = {"seeds": result.seeds, "wall_time_s": result.wall_time_s, "region": result.task.region.to_dict()}
+    arrays["meta"] = np.array(json.dumps(meta))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(handle, "wb") as file:
+            np.savez(file, **arrays)
+        os.replace(temporary, path)
+    except BaseException:
+        os.unlink(temporary)
+        raise
+
+
+def _load(path: Path, config: Config) -> TrainingResult:
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        task = make_task(config, region=BoxRegion.from_dict(meta["region"]))
+        n_params = sum(1 for k in data.files if k.startswith("param/"))
+        params = [torch.from_numpy(data[f"param/{i}"]) for i in range(n_params)]
+        generators = [np.random.default_rng(0) for _ in meta["seeds"]]
+        network = NAFEnsemble(generators, task.system.state_dim, task.system.input_dim, config.hidden,
+                              config.mu_scale, config.device)
+        network.load_learner_params(params)
+        history = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("history/")}
+        final = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("final/")}
+        bias = data["bias"] if "bias" in data.files else None
+        estimates = data["fixed_point_estimates"] if "fixed_point_estimates" in data.files else None
+    return TrainingResult(config, meta["seeds"], task, network, history, final, meta["wall_time_s"],
+                          bias, estimates)

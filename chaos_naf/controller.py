@@ -1,0 +1,319 @@
+"""A trained greedy controller as a file (Eq. 5 and Algorithm 1, line 27, without exploration).
+
+A :class:`Controller` holds the weights of ONE learner of a :class:`~chaos_naf.network.NAFEnsemble`
+and the region D it was trained on. Applied to a state ``x`` of the map it returns
+
+``u = mu(phi(x)) - bias``  if ``x`` is in D,      ``u = 0``  otherwise,
+
+where ``phi(x) = x - x_hat_f`` (Eq. 5), ``mu = mu_scale · tanh(·)`` is the policy head of Fig. 3 and
+``bias`` is an input offset removed from the policy (zero for the paper's method). The forward
+pass is plain numpy; torch is used only to read and write the file.
+
+The file is one ``torch.save`` archive of plain data (read back with ``weights_only=True``, so
+loading never unpickles arbitrary objects)::
+
+    {"format": "chaos_naf.controller", "format_version": 1,
+     "metadata_json": "<JSON text>",
+     "tensors": {"W0": (in, out), "b0": (out,), ..., "bias": (m,)}}
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .region import BoxRegion
+from .systems import ControlledMap
+
+__all__ = ["Controller", "ControllerFileError", "simulate", "FORMAT", "FORMAT_VERSION", "to_jsonable"]
+
+FORMAT = "chaos_naf.controller"
+FORMAT_VERSION = 1
+
+
+class ControllerFileError(ValueError):
+    """A controller file that is missing, unreadable, or not a chaos_naf controller of this version."""
+
+
+def to_jsonable(value):
+    """``value`` with numpy arrays and scalars turned into lists and numbers, and NaN/inf into None
+    (so that ``json.dumps(..., allow_nan=False)`` writes valid JSON)."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    return value
+
+
+def _output_input_dim(width: int) -> int:
+    """m such that ``1 + m + m(m+1)/2 == width`` (V, mu and the entries of P_L; Fig. 3)."""
+    m = 1
+    while 1 + m + m * (m + 1) // 2 < width:
+        m += 1
+    if 1 + m + m * (m + 1) // 2 != width:
+        raise ValueError(f"an output layer of {width} units is not 1 + m + m(m+1)/2 for any input dimension m")
+    return m
+
+
+class Controller:
+    """The greedy policy of one trained learner, usable without torch or the trainer.
+
+    ``params`` are the learner's weights in the order of :attr:`NAFEnsemble.params` without the
+    leading learner axis: ``W0 (n, h1), b0 (h1,), W1 (h1, h2), ..., W_last (h, 1 + m + m(m+1)/2),
+    b_last``. ``bias`` (shape (m,), default zeros) is subtracted from ``mu``.
+    """
+
+    def __init__(self, params: Sequence[np.ndarray], mu_scale: float, region: BoxRegion,
+                 bias: np.ndarray | None = None, metadata: dict | None = None):
+        if not isinstance(region, BoxRegion):
+            raise TypeError(f"region must be a BoxRegion; got {type(region).__name__}")
+        if not (isinstance(mu_scale, (int, float, np.floating)) and math.isfinite(mu_scale) and mu_scale > 0):
+            raise ValueError(f"mu_scale must be a positive finite number; got {mu_scale!r}")
+        params = [np.asarray(p) for p in params]
+        if len(params) < 2 or len(params) % 2:
+            raise ValueError(f"params must be pairs (W, b) of at least one layer; got {len(params)} arrays")
+        weights, biases = [], []
+        width = region.dim
+        for layer in range(len(params) // 2):
+            W, b = params[2 * layer], params[2 * layer + 1]
+            if W.ndim != 2 or W.shape[0] != width:
+                raise ValueError(f"W{layer} must have shape ({width}, out); got {W.shape}")
+            if b.shape != (W.shape[1],):
+                raise ValueError(f"b{layer} must have shape ({W.shape[1]},); got {b.shape}")
+            for name, array in ((f"W{layer}", W), (f"b{layer}", b)):
+                if not np.issubdtype(array.dtype, np.floating) or not np.all(np.isfinite(array)):
+                    raise ValueError(f"{name} must hold finite floating-point numbers")
+            weights.append(np.ascontiguousarray(W, dtype=np.float32))
+            biases.append(np.ascontiguousarray(b, dtype=np.float32))
+            width = W.shape[1]
+        self.input_dim = _output_input_dim(width)
+        self.state_dim = region.dim
+        m = self.input_dim
+        bias = np.zeros(m) if bias is None else np.asarray(bias, dtype=float).reshape(-1)
+        if bias.shape != (m,) or not np.all(np.isfinite(bias)):
+            raise ValueError(f"bias must hold {m} finite number(s); got {np.asarray(bias).tolist()}")
+        self._weights, self._biases = weights, biases
+        self.mu_scale = float(mu_scale)
+        self.region = region
+        self.bias = bias
+        self.metadata = to_jsonable(dict(metadata or {}))
+
+    # ------------------------------------------------------------------------------------ policy
+    @property
+    def params(self) -> list[np.ndarray]:
+        """The weights, ``[W0, b0, W1, b1, ...]`` (copies)."""
+        return [a.copy() for pair in zip(self._weights, self._biases) for a in pair]
+
+    @property
+    def fixed_point(self) -> np.ndarray:
+        """The estimate x_hat_f: the centre of D."""
+        return np.asarray(self.region.center, dtype=float)
+
+    def policy(self, s) -> np.ndarray:
+        """``mu(s) - bias`` for transformed states ``s`` of shape (..., n) → (..., m); no check of D."""
+        h = np.asarray(s, dtype=np.float32)
+        if h.shape[-1] != self.state_dim:
+            raise ValueError(f"states must have shape (..., {self.state_dim}); got {h.shape}")
+        last = len(self._weights) - 1
+        for layer, (W, b) in enumerate(zip(self._weights, self._biases)):
+            h = h @ W + b
+            if layer < last:
+                np.maximum(h, 0.0, out=h)
+        mu = self.mu_scale * np.tanh(h[..., 1:1 + self.input_dim].astype(np.float64))
+        return mu - self.bias
+
+    def inputs(self, x) -> np.ndarray:
+        """Eq. (5) and Algorithm 1 line 27 for states ``x`` of shape (N, n): inputs of shape (N, m)."""
+        x = np.asarray(x, dtype=float)
+        if x.ndim != 2 or x.shape[1] != self.state_dim:
+            raise ValueError(f"states must have shape (N, {self.state_dim}); got {x.shape}")
+        s, inside = self.region.phi(x)
+        u = self.policy(s)
+        u[~inside] = 0.0
+        return u
+
+    def __call__(self, x) -> np.ndarray:
+        """Inputs for states ``x`` of shape (N, n) in the map's own coordinates: shape (N,) when
+        m == 1, else (N, m). A single state of shape (n,) gives a scalar (m == 1) or shape (m,)."""
+        x = np.asarray(x, dtype=float)
+        single = x.ndim == 1
+        u = self.inputs(x[None, :] if single else x)
+        if self.input_dim == 1:
+            u = u[:, 0]
+        return u[0] if single else u
+
+    def __repr__(self) -> str:
+        widths = [self.state_dim] + [W.shape[1] for W in self._weights]
+        return (f"Controller(layers={widths}, mu_scale={self.mu_scale}, x_hat_f={list(self.region.center)}, "
+                f"bias={self.bias.tolist()})")
+
+    # ---------------------------------------------------------------------------------- training
+    @classmethod
+    def from_training(cls, result, i: int) -> "Controller":
+        """Learner ``i`` of a :class:`~chaos_naf.trainer.TrainingResult` as a controller."""
+        from . import __version__
+
+        n_learners = result.network.n_learners
+        if not (isinstance(i, (int, np.integer)) and 0 <= i < n_learners):
+            raise IndexError(f"learner index must lie in 0..{n_learners - 1}; got {i!r}")
+        params = []
+        for k, p in enumerate(result.network.learner_params(int(i))):
+            array = p.numpy()[0]
+            params.append(array if k % 2 == 0 else array.reshape(-1))
+        config, task = result.config, result.task
+        bias = None if result.bias is None else np.asarray(result.bias[i], dtype=float)
+        system = task.system
+        metadata = {
+            "fixed_point": list(task.region.center),
+            "region": task.region.to_dict(),
+            "config": config.to_dict(),
+            "seed": int(result.seeds[i]),
+            "learner_index": int(i),
+            "package_version": __version__,
+            "system": {"name": getattr(system, "name", type(system).__name__), "class": type(system).__name__,
+                       "parameters": system.parameters()},
+            "method": config.method,
+            "mu_scale": float(config.mu_scale),
+            "bias": None if bias is None else bias.tolist(),
+        }
+        if getattr(result, "fixed_point_estimates", None) is not None:
+            metadata["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i], dtype=float).tolist()
+        if getattr(result, "final", None):
+            metadata["final_metrics"] = {k: np.asarray(v)[i] for k, v in result.final.items()}
+        return cls(params, config.mu_scale, task.region, bias=bias, metadata=metadata)
+
+    # -------------------------------------------------------------------------------------- file
+    def save(self, path) -> Path:
+        """Write the controller to ``path`` atomically (a temporary file in the same folder, then
+        ``os.replace``): a reader never sees a half-written file. Returns the path."""
+        import torch
+
+        path = Path(path)
+        metadata = dict(self.metadata)
+        metadata["region"] = self.region.to_dict()
+        metadata["mu_scale"] = self.mu_scale
+        metadata["bias"] = self.bias.tolist()
+        tensors = {}
+        for layer, (W, b) in enumerate(zip(self._weights, self._biases)):
+            tensors[f"W{layer}"] = torch.from_numpy(W.copy())
+            tensors[f"b{layer}"] = torch.from_numpy(b.copy())
+        tensors["bias"] = torch.from_numpy(self.bias.astype(np.float64))
+        payload = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                   "metadata_json": json.dumps(to_jsonable(metadata), allow_nan=False, sort_keys=True),
+                   "tensors": tensors}
+        folder = path.parent if str(path.parent) else Path(".")
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        try:
+            with os.fdopen(handle, "wb") as stream:
+                torch.save(payload, stream)
+                stream.flush()
+                os.fsync(stream.fileno())
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(temporary, 0o666 & ~mask)  # mkstemp makes 0600; give the file the usual mode
+            os.replace(temporary, path)
+        except BaseException:
+            try:
+                os.unlink(temporary)
+            except FileNotFoundError:
+                pass
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Controller":
+        """Read a file written by :meth:`save`. Raises :class:`ControllerFileError` for a missing,
+        corrupt or truncated file, a file of another format or version, or wrong tensors."""
+        import torch
+
+        path = Path(path)
+        where = f"controller file {str(path)!r}"
+        if not path.exists():
+            raise ControllerFileError(f"{where} does not exist")
+        if not path.is_file():
+            raise ControllerFileError(f"{where} is not a file")
+        try:
+            payload = torch.load(path, weights_only=True, map_location="cpu")
+        except Exception as error:  # torch raises many kinds for a damaged archive
+            text = str(error).strip()
+            reason = type(error).__name__ + (f": {text.splitlines()[0][:160]}" if text else "")
+            raise ControllerFileError(f"{where} is not a readable controller file: expected a torch.save "
+                                      f"archive of plain data (the file is corrupt, truncated or of another "
+                                      f"kind; {reason})") from error
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+            raise ControllerFileError(f"{where} is not a chaos_naf controller: expected format {FORMAT!r}, "
+                                      f"found {found!r}")
+        if payload.get("format_version") != FORMAT_VERSION:
+            raise ControllerFileError(f"{where} has format_version {payload.get('format_version')!r}; "
+                                      f"this version of chaos_naf reads format_version {FORMAT_VERSION}")
+        try:
+            metadata = json.loads(payload["metadata_json"])
+            if not isinstance(metadata, dict):
+                raise TypeError("metadata_json is not a JSON object")
+            region = BoxRegion.from_dict(metadata["region"])
+            mu_scale = float(metadata["mu_scale"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ControllerFileError(f"{where} has invalid metadata: expected a JSON object with 'region' "
+                                      f"and 'mu_scale' ({error})") from error
+        tensors = payload.get("tensors")
+        if not isinstance(tensors, dict) or not all(isinstance(t, torch.Tensor) for t in tensors.values()):
+            raise ControllerFileError(f"{where} has no 'tensors' dictionary of tensors")
+        layers = 0
+        while f"W{layers}" in tensors:
+            layers += 1
+        expected = {f"{kind}{layer}" for layer in range(layers) for kind in "Wb"} | {"bias"}
+        if layers == 0 or set(tensors) != expected:
+            raise ControllerFileError(f"{where} has tensors {sorted(tensors)}; expected W0, b0, ..., "
+                                      f"W{{L-1}}, b{{L-1}} and bias")
+        params = []
+        for layer in range(layers):
+            params += [tensors[f"W{layer}"].numpy(), tensors[f"b{layer}"].numpy()]
+        try:
+            return cls(params, mu_scale, region, bias=tensors["bias"].numpy(), metadata=metadata)
+        except (TypeError, ValueError) as error:
+            raise ControllerFileError(f"{where} holds inconsistent weights: {error}") from error
+
+
+def simulate(controller: Controller, system: ControlledMap, x0, steps: int):
+    """The closed loop ``x_{k+1} = F(x_k, u_k)``, ``u_k = controller(x_k)`` for ``steps`` steps.
+
+    ``x0`` of shape (n,) gives ``(trajectory (steps+1, n), inputs (steps, m))``; a batch of starts
+    of shape (B, n) gives ``(trajectory (steps+1, B, n), inputs (steps, B, m))``.
+    """
+    steps = int(steps)
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0; got {steps}")
+    x = np.array(x0, dtype=float)
+    single = x.ndim == 1
+    x = x[None, :] if single else x
+    if x.ndim != 2 or x.shape[1] != system.state_dim:
+        raise ValueError(f"x0 must have shape ({system.state_dim},) or (B, {system.state_dim}); got {np.shape(x0)}")
+    if controller.state_dim != system.state_dim or controller.input_dim != system.input_dim:
+        raise ValueError(f"the controller ({controller.state_dim} states, {controller.input_dim} inputs) does not "
+                         f"fit the system ({system.state_dim} states, {system.input_dim} inputs)")
+    trajectory = np.empty((steps + 1, *x.shape))
+    inputs = np.empty((steps, x.shape[0], system.input_dim))
+    trajectory[0] = x
+    for k in range(steps):
+        u = controller.inputs(x)
+        x = system.step(x, u)
+        trajectory[k + 1] = x
+        inputs[k] = u
+    if single:
+        return trajectory[:, 0], inputs[:, 0]
+    return trajectory, inputs

@@ -1,0 +1,159 @@
+"""Ours, not the paper's: remove the learned policy's bias at a fixed point found from closed-loop data.
+
+Why it is needed (see the book's chapter on the learned controller): at the Gumowski–Mira fixed
+point (1, 0) the Jacobian has an eigenvalue exactly 1, so every small constant input ``u = c``
+has a nearby equilibrium of the forced map, and the reward of Eq. (6) for holding it,
+``-M2 c^2`` per step, is far below what the critic can resolve. The learned loop therefore settles
+on one of these forced equilibria with a constant nonzero input.
+
+The fix uses only black-box runs of the plant:
+
+1. *Probe.* Run the greedy loop ``u = mu(s) - bias + c`` for a few constant offsets ``c``. Where it
+   settles, ``x*`` is an equilibrium of the map forced by the settled input ``u*``:
+   ``F(x*, u*) = x*``.
+2. *Fit.* The settled pairs lie on the curve of forced equilibria. Along its main direction ``t``
+   fit ``u*(t)`` and ``x*(t)`` by quadratics and take the point where ``u*`` vanishes (or, where the
+   fitted parabola only touches zero, as at a degenerate fixed point, its vertex): there the
+   forced equilibrium needs no input, so it is a fixed point of the uncontrolled map.
+3. *Re-probe* around that estimate, with the policy's zero-input point moved to both sides of
+   it, and fit again (twice, with finer spacing).
+4. *Remove the bias:* ``u = mu(s) - mu(s_hat*)`` with ``s_hat* = x_hat* - x_hat_f``, so the
+   controller applies no input at the estimated fixed point.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .evaluate import rollout
+
+__all__ = ["ProbeResult", "probe_settled_points", "fixed_point_from_settled", "remove_bias"]
+
+
+class ProbeResult(NamedTuple):
+    """Settled points of the probes: arrays (E, J, ·) with ``settled`` (E, J) marking valid ones."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    settled: np.ndarray
+
+
+def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, steps: int,
+                         tolerance: float = 1e-6) -> ProbeResult:
+    """Run ``u = mu(s) - shift[i, j]`` for every learner i and probe j (``shift`` of shape
+    (E, J, m)) from the states ``start`` (E, n); a run has settled when its last step moved less
+    than ``tolerance`` (infinity norm) and it ended inside D. The recorded input is the one the
+    plant received, so each settled pair satisfies ``F(x*, u*) = x*``."""
+    system, region, reward, _ = task
+    E, J, _ = shift.shape
+
+    def policy(s):
+        return network.act(s) - shift
+
+    x0 = np.broadcast_to(start[:, None, :], (E, J, system.state_dim))
+    before = rollout(system, region, reward, policy, x0, steps - 1)
+    after = rollout(system, region, reward, policy, before.final_state, 1)
+    moved = np.abs(after.final_state - before.final_state).max(axis=-1)
+    settled = (moved < tolerance) & region.contains(after.final_state)
+    return ProbeResult(after.final_state, after.final_input, settled)
+
+
+def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarray | None:
+    """Step 2 for one learner: the state on the fitted curve of forced equilibria where the input
+    vanishes. ``states`` (J, n), ``inputs`` (J, 1) of settled probes; None with fewer than 3."""
+    if len(states) < 3:
+        return None
+    centre = states.mean(axis=0)
+    _, _, vt = np.linalg.svd(states - centre, full_matrices=False)
+    t = (states - centre) @ vt[0]
+    span = np.ptp(t)
+    if span <= 0:
+        return None
+    u_fit = np.polyfit(t, inputs[:, 0], 2)
+    candidates = [r.real for r in np.roots(u_fit) if abs(r.imag) < 1e-12]
+    candidates = [r for r in candidates if t.min() - span <= r <= t.max() + span]
+    if not candidates and u_fit[0] != 0:
+        candidates = [-u_fit[1] / (2 * u_fit[0])]               # the parabola only touches zero
+    if not candidates:
+        return None
+    nearest = t[np.argmin(np.abs(inputs[:, 0]))]
+    t_star = min(candidates, key=lambda r: abs(r - nearest))
+    return np.array([np.polyval(np.polyfit(t, states[:, i], 2), t_star) for i in range(states.shape[1])])
+
+
+def _fit_each(task, probe: ProbeResult) -> np.ndarray:
+    estimates = np.full((probe.states.shape[0], task.system.state_dim), np.nan)
+    for i, keep in enumerate(probe.settled):
+        point = fixed_point_from_settled(probe.states[i, keep], probe.inputs[i, keep])
+        if point is not None and task.region.contains(point):
+            estimates[i] = point
+    return estimates
+
+
+def remove_bias(result, progress: bool = True) -> None:
+    """Steps 1–4 for every learner of a :class:`~chaos_naf.trainer.TrainingResult`, in place:
+    sets ``result.bias`` (E, m) and ``result.fixed_point_estimates`` (E, n; NaN where the probes
+    failed, in which case that learner's bias stays 0) and re-evaluates ``result.final``.
+
+    Stage 1 probes constant offsets ``config.probe_offsets`` (and 0) around the learned policy.
+    Each later stage re-probes around the current estimate ``x_hat*``: probe j puts the policy's
+    zero-input point at ``x_hat* + j h v`` (``j = -2..2``, ``v`` the main direction of the
+    stage-1 settled points, ``h`` from ``config.probe_spacings``), so the settled points straddle
+    the fixed point, and the fit is repeated on them.
+    """
+    config, task, network = result.config, result.task, result.network
+    E, n, m = network.n_learners, task.system.state_dim, task.system.input_dim
+    center = np.asarray(task.region.center)
+    start = np.broadcast_to(center, (E, n)).copy()
+    offsets = np.concatenate([[0.0], np.asarray(config.probe_offsets, dtype=float)])
+    probe = probe_settled_points(task, network, np.broadcast_to(-offsets[None, :, None], (E, len(offsets), m)).copy(),
+                                 start, config.probe_steps)
+    estimates = _fit_each(task, probe)
+    direction = np.tile(np.eye(n)[0], (E, 1))
+    for i, keep in enumerate(probe.settled):
+        if keep.sum() >= 2:
+            points = probe.states[i, keep]
+            direction[i] = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)[2][0]
+    steps = np.arange(-2, 3)
+    for spacing in tqdm(config.probe_spacings, desc="closed-loop probes", disable=not progress):
+        valid = np.all(np.isfinite(estimates), axis=1)
+        points = estimates[:, None, :] + spacing * steps[None, :, None] * direction[:, None, :]  # (E, 5, n)
+        points = np.where(valid[:, None, None], points, center)
+        shift = network.act(points - center)                     # zero input at each probe point
+        probe = probe_settled_points(task, network, shift, np.where(valid[:, None], estimates, start),
+                                     config.probe_steps)
+        refined = _fit_each(task, probe)
+        better = valid & np.all(np.isfinite(refined), axis=1)
+        estimates[better] = refined[better]
+    valid = np.all(np.isfinite(estimates), axis=1)
+    s_star = np.where(valid[:, None], estimates - center, 0.0)
+    result.bias = np.where(valid[:, None], network.act(s_star), 0.0)
+    result.fixed_point_estimates = estimates
+    result.final = _greedy_with_bias(result)
+
+
+def _greedy_with_bias(result) -> dict:
+    """The final greedy metrics of :func:`~chaos_naf.trainer.train` for the bias-removed policy."""
+    from .trainer import LearnerStreams, _Learners
+
+    streams = [LearnerStreams(seed) for seed in result.seeds]
+    learners = _Learners.__new__(_Learners)
+    learners.config, learners.task, learners.streams = result.config, result.task, streams
+    learners.network = _BiasedPolicy(result.network, result.bias)
+    return learners.greedy_metrics(result.config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
+
+
+class _BiasedPolicy:
+    """A network whose ``act`` subtracts a per-learner bias; everything else is the network's."""
+
+    def __init__(self, network, bias):
+        self._network, self._bias = network, bias
+
+    def act(self, s):
+        mu = self._network.act(s)
+        return mu - (self._bias if mu.ndim == 2 else self._bias[:, None, :])
+
+    def __getattr__(self, name):
+        return getattr(self._network, name)

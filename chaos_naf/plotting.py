@@ -1,0 +1,233 @@
+"""Matplotlib helpers for the book's figures (Fig. 1 and 5–8 of the paper). Each returns its Figure.
+
+The helpers never choose a backend (no ``matplotlib.use``): the notebooks draw inline and the
+tests set Agg themselves. Every helper accepts an ``ax`` to draw into where that makes sense, so
+that chapters can compose panels; without one it makes a new figure.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["mean_confidence_interval", "legend", "plot_attractor", "plot_region",
+           "plot_learning_curve", "plot_time_response", "plot_control_map", "ATTRACTOR_GREY",
+           "KEPT_ORANGE"]
+
+#: Colours of Fig. 5: uncontrolled states in grey, kept (near-stationary) states in orange.
+ATTRACTOR_GREY = "0.55"
+KEPT_ORANGE = "tab:orange"
+
+
+def _new_axes(ax=None, figsize=(5.0, 4.0)):
+    import matplotlib.pyplot as plt
+
+    if ax is not None:
+        return ax.figure, ax
+    fig, ax = plt.subplots(figsize=figsize, layout="constrained")
+    return fig, ax
+
+
+def legend(ax, marker_size: float = 20.0, **options):
+    """``ax.legend(**options)`` with scatter markers enlarged to ``marker_size`` (points²), so that
+    the tiny dots of an attractor stay visible in the legend. Returns the Legend."""
+    from matplotlib.collections import PathCollection
+
+    options.setdefault("fontsize", "small")
+    result = ax.legend(**options)
+    for handle in getattr(result, "legend_handles", getattr(result, "legendHandles", [])):
+        if isinstance(handle, PathCollection):
+            handle.set_sizes([marker_size])
+    return result
+
+
+def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
+    """Mean and two-sided Student-t confidence interval of ``values`` along ``axis``, ignoring NaN.
+
+    Returns ``(mean, low, high)``, arrays with ``axis`` removed. With ``n`` finite values the
+    half-width is ``t_{(1+c)/2, n-1} · s / sqrt(n)`` (``s`` the sample standard deviation with
+    ``ddof = 1``): the band of Fig. 6 ("the 99% confidence interval" over 100 learners). Where fewer
+    than two values are finite the interval is NaN (and the mean too where none is).
+    """
+    from scipy import stats
+
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1); got {confidence!r}")
+    values = np.asarray(values, dtype=float)
+    finite = np.isfinite(values)
+    n = finite.sum(axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        total = np.where(finite, values, 0.0).sum(axis=axis)
+        mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+        deviation = np.where(finite, values - np.expand_dims(mean, axis), 0.0)
+        variance = np.where(n > 1, (deviation ** 2).sum(axis=axis) / np.maximum(n - 1, 1), np.nan)
+        sem = np.sqrt(variance / np.maximum(n, 1))
+        t = stats.t.ppf(0.5 + confidence / 2.0, np.where(n > 1, n - 1, 1))
+        half = np.where(n > 1, t * sem, np.nan)
+    return mean, mean - half, mean + half
+
+
+def plot_region(region, ax=None, *, transformed: bool = False, label: str | None = "region $D$",
+                **style):
+    """Draw the box D of Fig. 1 (or D' = D - x_hat_f with ``transformed=True``) as a dashed
+    rectangle (``style`` overrides the Rectangle's keywords). Returns the Figure."""
+    from matplotlib.patches import Rectangle
+
+    fig, ax = _new_axes(ax)
+    low, high = np.asarray(region.low, dtype=float), np.asarray(region.high, dtype=float)
+    center = np.asarray(region.center, dtype=float)
+    if transformed:
+        low, high, center = low - center, high - center, np.zeros_like(center)
+    options = {"fill": False, "edgecolor": "tab:blue", "linestyle": "--", "linewidth": 1.5}
+    options.update(style)
+    ax.add_patch(Rectangle(tuple(low[:2]), *(high[:2] - low[:2]), label=label, **options))
+    ax.update_datalim([tuple(low[:2]), tuple(high[:2])])
+    ax.autoscale_view()
+    return fig
+
+
+def plot_attractor(points, kept=None, region=None, fixed_point=None, ax=None, *,
+                   max_points: int = 400_000, point_size: float = 0.05, kept_size: float = 4.0):
+    """Fig. 5 (and, with ``region``, Fig. 1): uncontrolled states ``points`` (N, 2) in grey, the kept
+    states of Eq. (2) ``kept`` (L, 2) in orange, the box D and a marker at ``fixed_point``.
+
+    More than ``max_points`` points are thinned evenly (the picture does not change). The scatter
+    is rasterized so that vector output stays small. Returns the Figure.
+    """
+    fig, ax = _new_axes(ax, figsize=(5.5, 4.5))
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) > max_points:
+        points = points[:: int(np.ceil(len(points) / max_points))]
+    ax.scatter(points[:, 0], points[:, 1], s=point_size, c=ATTRACTOR_GREY, marker=".", linewidths=0,
+               rasterized=True, label="uncontrolled states")
+    if kept is not None and len(kept):
+        kept = np.asarray(kept, dtype=float).reshape(-1, 2)
+        ax.scatter(kept[:, 0], kept[:, 1], s=kept_size, c=KEPT_ORANGE, marker="o", linewidths=0,
+                   rasterized=True, label=r"kept states, Eq. (2)")
+    if region is not None:
+        plot_region(region, ax)
+    if fixed_point is not None:
+        fixed_point = np.asarray(fixed_point, dtype=float).ravel()
+        ax.plot(fixed_point[0], fixed_point[1], marker="x", color="k", markersize=8, linestyle="none",
+                label=r"$\hat{x}_f$")
+    ax.set_xlabel("$x$")
+    ax.set_ylabel("$y$")
+    legend(ax, loc="best")
+    return fig
+
+
+def plot_learning_curve(curves, confidence: float = 0.99, ax=None, label: str | None = None,
+                        color=None):
+    """Fig. 6: ``curves`` of shape (M, E) (behaviours × learners); the mean over learners as a line
+    and the Student-t ``confidence`` interval as a band, both ignoring NaN. A 1-D array is one
+    learner (no band). Behaviours are numbered from 1 on the horizontal axis. Returns the Figure."""
+    fig, ax = _new_axes(ax, figsize=(6.0, 3.8))
+    curves = np.asarray(curves, dtype=float)
+    if curves.ndim == 1:
+        curves = curves[:, None]
+    if curves.ndim != 2:
+        raise ValueError(f"curves must have shape (M, E); got {curves.shape}")
+    mean, low, high = mean_confidence_interval(curves, confidence, axis=1)
+    episodes = np.arange(1, len(curves) + 1)
+    (line,) = ax.plot(episodes, mean, label=label, color=color)
+    if curves.shape[1] > 1:
+        ax.fill_between(episodes, low, high, color=line.get_color(), alpha=0.25, linewidth=0,
+                        label=None if label is None else f"{confidence:.0%} interval")
+    ax.set_xlabel("behaviour (episode)")
+    ax.set_ylabel("mean immediate reward")
+    if label is not None:
+        ax.legend(loc="lower right", fontsize="small")
+    return fig
+
+
+def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_k$"), axes=None):
+    """Fig. 7: the states ``trajectory`` (K+1, n) and the inputs ``inputs`` (K, m) against k, one
+    panel per state component and one for u. Leading or trailing unit axes (e.g. a single learner
+    and start of :func:`chaos_naf.evaluate.rollout`) are squeezed. With ``region`` the bounds of D
+    are dashed lines and the steps where the state lies in D are shaded. Returns the Figure."""
+    import matplotlib.pyplot as plt
+
+    trajectory = np.asarray(trajectory, dtype=float)
+    inputs = np.asarray(inputs, dtype=float)
+    trajectory = trajectory.reshape(trajectory.shape[0], -1)
+    inputs = inputs.reshape(inputs.shape[0], -1)
+    if inputs.shape[0] not in (trajectory.shape[0], trajectory.shape[0] - 1):
+        raise ValueError(f"inputs ({inputs.shape[0]} steps) do not fit the trajectory "
+                         f"({trajectory.shape[0]} states)")
+    n, m = trajectory.shape[1], inputs.shape[1]
+    if axes is None:
+        fig, axes = plt.subplots(n + m, 1, sharex=True, figsize=(6.5, 1.6 * (n + m) + 0.6),
+                                 layout="constrained")
+    else:
+        axes = np.ravel(axes)
+        fig = axes[0].figure
+    k = np.arange(trajectory.shape[0])
+    inside = None if region is None else region.contains(trajectory)
+    names = list(labels) + [f"$x^{{({i})}}_k$" for i in range(len(labels), n)]
+    for i in range(n):
+        axes[i].plot(k, trajectory[:, i], color="tab:blue", linewidth=1)
+        axes[i].set_ylabel(names[i])
+        if region is not None:
+            for bound in (region.low[i], region.high[i]):
+                axes[i].axhline(bound, color="tab:blue", linestyle="--", linewidth=0.8, alpha=0.6)
+    for j in range(m):
+        axes[n + j].plot(np.arange(inputs.shape[0]), inputs[:, j], color="tab:red", linewidth=1)
+        axes[n + j].set_ylabel("$u_k$" if m == 1 else f"$u^{{({j})}}_k$")
+    if inside is not None and inside.any():
+        for ax in axes[: n + m]:
+            ax.fill_between(k, 0, 1, where=inside, transform=ax.get_xaxis_transform(), color="tab:green",
+                            alpha=0.12, linewidth=0, step="mid")
+    axes[n + m - 1].set_xlabel("$k$")
+    return fig
+
+
+def _control_values(controller: Callable | object, grid: np.ndarray, learner: int) -> np.ndarray:
+    """The first input component of ``controller`` at transformed states ``grid`` (B, n), shape (B,)."""
+    if hasattr(controller, "policy"):  # a chaos_naf.controller.Controller: policy maps s to mu(s) - bias
+        values = np.asarray(controller.policy(grid), dtype=float)
+    elif hasattr(controller, "act"):  # a NAFEnsemble: act maps (E, B, n) to (E, B, m)
+        E = getattr(controller, "n_learners", 1)
+        values = np.asarray(controller.act(np.broadcast_to(grid, (E, *grid.shape))), dtype=float)
+        return values[learner, :, 0]
+    else:
+        values = np.asarray(controller(grid), dtype=float)
+    if values.ndim == 3:  # a policy of the (E, B, n) -> (E, B, m) kind given (B, n)
+        values = values[learner]
+    if values.ndim == 2:
+        values = values[:, 0]
+    if values.shape != (len(grid),):
+        raise ValueError(f"the controller returned shape {values.shape} for {len(grid)} states")
+    return values
+
+
+def plot_control_map(controller_or_function, region, points: int = 101, mark=None, ax=None, *,
+                     learner: int = 0, cmap: str = "coolwarm", vmax: float | None = None,
+                     colorbar_label: str = "$u = \\mu(s)$"):
+    """Fig. 8: the control input over D' as a colour map on a ``points`` × ``points`` grid.
+
+    ``controller_or_function`` is a :class:`~chaos_naf.controller.Controller` (its ``policy``, i.e.
+    ``mu(s) - bias``), a :class:`~chaos_naf.network.NAFEnsemble` (its ``act``; learner ``learner``
+    is drawn) or a function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
+    (A Controller *called* on states applies phi itself; here the grid is already in D'.) ``mark`` (transformed coordinates, e.g. the converged state of Fig. 7) gets a cross.
+    The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). Returns the Figure.
+    """
+    from chaos_naf.evaluate import grid_over_region
+
+    fig, ax = _new_axes(ax, figsize=(5.2, 4.3))
+    grid = grid_over_region(region, points)
+    u = _control_values(controller_or_function, grid, learner).reshape(points, points)
+    half = region.half_width
+    extent = (-half[0], half[0], -half[1], half[1])
+    scale = float(np.nanmax(np.abs(u))) if vmax is None else float(vmax)
+    scale = scale if scale > 0 else 1.0
+    image = ax.imshow(u, origin="lower", extent=extent, cmap=cmap, vmin=-scale, vmax=scale,
+                      aspect="auto", interpolation="nearest")
+    fig.colorbar(image, ax=ax, label=colorbar_label)
+    if mark is not None:
+        mark = np.asarray(mark, dtype=float).ravel()
+        ax.plot(mark[0], mark[1], marker="x", color="k", markersize=10, markeredgewidth=2,
+                linestyle="none")
+    ax.set_xlabel("$s^x$")
+    ax.set_ylabel("$s^y$")
+    return fig

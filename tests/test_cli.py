@@ -1,0 +1,210 @@
+"""The chaos-naf command line: estimate, train, evaluate, and one-line errors for bad input."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from chaos_naf import cli
+from chaos_naf.config import METHODS
+from chaos_naf.controller import Controller
+
+#: Region estimation small enough for tests (a fraction of a second).
+SMALL_REGION = ["--observe-initial", "500", "--observe-steps", "2000"]
+#: A training run of about a second.
+TINY_TRAIN = ["-E", "2", "-M", "2", "--seed", "5", "--steps-per-behaviour", "300", "--update-interval", "20",
+              "--eval-starts", "2", "--final-eval-starts", "3", "--quiet", *SMALL_REGION]
+
+
+def _strict_json(text: str):
+    """json.loads that rejects NaN and Infinity tokens (invalid JSON)."""
+    def reject(token):
+        raise ValueError(f"invalid JSON token {token}")
+    return json.loads(text, parse_constant=reject)
+
+
+def _error_line(capsys) -> str:
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("chaos-naf: error: ")
+    assert "Traceback" not in captured.err and captured.out == ""
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 0
+    return out
+
+
+# ------------------------------------------------------------------------------------------ estimate
+def test_estimate_json(capsys):
+    assert cli.main(["estimate", *SMALL_REGION, "--json"]) == 0
+    data = _strict_json(capsys.readouterr().out)
+    assert {"fixed_point", "n_kept", "region", "clusters", "n_observed", "eps", "p"} <= set(data)
+    assert np.allclose(data["fixed_point"], [1.0, 0.0], atol=0.1)  # few samples here
+    assert data["n_kept"] > 0 and data["n_observed"] == 500 * 2000
+    assert np.allclose(np.subtract(data["region"]["high"], data["region"]["low"]), 2.0)
+    assert data["eps"] == 0.02 and data["p"] == 1
+
+
+def test_estimate_text_and_options(capsys):
+    assert cli.main(["estimate", *SMALL_REGION, "--eps", "0.05", "--p", "inf", "--seed", "3",
+                     "--half-width", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "x_hat_f" in out and "region D" in out and "eps=0.05, p=inf" in out
+
+
+# ------------------------------------------------------------------------------------------ errors
+@pytest.mark.parametrize("argv, mentions", [
+    (["train", "--learners", "-1", "--out", "OUT"], "--learners"),
+    (["train", "--learners", "0", "--out", "OUT"], "integer >= 1"),
+    (["train", "--episodes", "2.5", "--out", "OUT"], "--episodes"),
+    (["train", "--method", "nope", "--out", "OUT"], "paper"),
+    (["train", "--sigma", "nan", "--out", "OUT"], "finite"),
+    (["train", "--learning-rate", "inf", "--out", "OUT"], "finite"),
+    (["train", "--gamma", "1.5", "--out", "OUT"], "gamma"),            # a Config ValueError
+    (["train", "--clip-td", "lots", "--out", "OUT"], "'none'"),
+    (["train", "--device", "tpu", "--out", "OUT"], "cpu or cuda"),
+    (["train"], "--out"),
+    (["estimate", "--p", "3"], "1, 2 or inf"),
+    (["estimate", "--eps", "-0.1"], "positive"),
+    (["estimate", "--observe-initial", "1", "--observe-steps", "1"], "Eq. (2)"),
+    (["evaluate", "MISSING"], "MISSING"),
+    (["evaluate"], "DIR"),
+    (["frobnicate"], "frobnicate"),
+    ([], "COMMAND"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(argv, mentions, tmp_path, capsys):
+    argv = [str(tmp_path / "out") if a == "OUT" else str(tmp_path / "missing") if a == "MISSING" else a
+            for a in argv]
+    assert cli.main(argv) == 2
+    line = _error_line(capsys)
+    assert mentions.replace("MISSING", str(tmp_path / "missing")) in line
+    assert os.listdir(tmp_path) == []
+
+
+def test_module_entry_point_prints_one_line_without_traceback(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "chaos_naf", "estimate", "--p", "3"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        "chaos-naf: error: argument --p: expected 1, 2 or inf (the l_p norm of Eq. 2); got '3'"]
+
+
+def test_train_help_lists_the_methods(capsys):
+    assert cli.main(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    for name, description in METHODS.items():
+        assert name in out and description in out
+
+
+# ------------------------------------------------------------------------------------------- train
+def test_train_writes_history_controllers_and_summary(run_dir):
+    assert sorted(os.listdir(run_dir)) == ["controllers", "history.npz", "summary.json"]
+    assert sorted(os.listdir(run_dir / "controllers")) == ["learner_000.pt", "learner_001.pt"]
+    assert [p for p in os.listdir(run_dir.parent) if p != "run"] == []      # no temporary folders left
+    with np.load(run_dir / "history.npz") as history:
+        assert "learning_curve" in history and "capture_fraction" in history
+        assert all(history[k].shape == (2, 2) for k in history.files)
+
+
+def test_summary_json(run_dir):
+    summary = _strict_json((run_dir / "summary.json").read_text())
+    for key in ("fixed_point", "region", "config", "wall_time_s", "package_version", "learners", "mean", "ci99"):
+        assert key in summary, key
+    assert summary["config"]["method"] == "paper" and summary["config"]["behaviours"] == 2
+    assert summary["config"]["steps_per_behaviour"] == 300
+    assert summary["region"]["center"] == summary["fixed_point"]
+    learners = summary["learners"]
+    assert [row["seed"] for row in learners] == [5, 6]
+    for row in learners:
+        for key in ("seed", "controller", "capture_fraction", "final_distance_to_true_fixed_point",
+                    "final_distance_to_estimate", "steady_abs_u", "max_value", "max_P", "learning_curve",
+                    "paper_start_final_state"):
+            assert key in row, key
+        assert len(row["learning_curve"]) == 2 and len(row["paper_start_final_state"]) == 2
+        controller = Controller.load(run_dir / row["controller"])
+        assert controller.metadata["seed"] == row["seed"]
+    for key in ("capture_fraction", "final_distance_to_true_fixed_point", "steady_abs_u", "max_value"):
+        assert key in summary["mean"] and key in summary["ci99"]
+    values = [row["max_value"] for row in learners]
+    assert summary["mean"]["max_value"] == pytest.approx(np.mean(values))
+    low, high = summary["ci99"]["max_value"]
+    assert low <= summary["mean"]["max_value"] <= high
+
+
+def test_existing_output_is_refused_then_overwritten(run_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 2
+    assert "--overwrite" in _error_line(capsys)
+    assert os.listdir(out) == ["keep.txt"]
+    assert cli.main(["train", *TINY_TRAIN, "-M", "1", "--out", str(out), "--overwrite"]) == 0
+    assert sorted(os.listdir(out)) == ["controllers", "history.npz", "summary.json"]
+    assert os.listdir(tmp_path) == ["run"]
+
+
+def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
+    def broken(self, path):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Controller, "save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--out", str(tmp_path / "run")])
+    assert os.listdir(tmp_path) == []
+
+
+def test_bias_removal_method_implies_its_settings(tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--probe-steps", "50", "--method",
+                     "bias-removal", "--out", str(out)]) == 0
+    summary = _strict_json((out / "summary.json").read_text())
+    assert summary["config"]["method"] == "bias-removal"
+    assert summary["config"]["ou_sigma"] == 0.5 and summary["config"]["td_target_clip"] == 0.0
+    assert "bias" in summary["learners"][0]
+
+
+# ---------------------------------------------------------------------------------------- evaluate
+def test_evaluate_json(run_dir, capsys):
+    assert cli.main(["evaluate", str(run_dir), "--starts", "3", "--steps", "200", "--json"]) == 0
+    data = _strict_json(capsys.readouterr().out)
+    assert len(data["learners"]) == 2 and data["starts"] == 3 and data["steps"] == 200
+    for row in data["learners"]:
+        for key in ("capture_fraction", "final_distance_to_true_fixed_point", "final_distance_to_estimate",
+                    "steady_abs_u", "paper_start_final_state", "paper_start_distance_to_true_fixed_point",
+                    "paper_start_distance_to_estimate", "paper_start_final_abs_u"):
+            assert key in row, key
+    assert "capture_fraction" in data["mean"] and "capture_fraction" in data["ci99"]
+
+
+def test_evaluate_table(run_dir, capsys):
+    assert cli.main(["evaluate", str(run_dir), "--starts", "2", "--steps", "100"]) == 0
+    out = capsys.readouterr().out
+    assert "mean" in out and "capture" in out
+
+
+def test_evaluate_rejects_a_corrupt_controller(run_dir, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    target = copy / "controllers" / "learner_001.pt"
+    target.write_bytes(target.read_bytes()[:100])
+    assert cli.main(["evaluate", str(copy)]) == 2
+    assert "learner_001.pt" in _error_line(capsys)
+
+
+def test_evaluate_rejects_a_folder_without_summary(tmp_path, capsys):
+    assert cli.main(["evaluate", str(tmp_path)]) == 2
+    assert "summary.json" in _error_line(capsys)
+    (tmp_path / "summary.json").write_text("{broken")
+    assert cli.main(["evaluate", str(tmp_path)]) == 2
+    assert "not a valid training summary" in _error_line(capsys)

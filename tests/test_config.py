@@ -1,0 +1,133 @@
+"""The configuration: the paper's table as defaults, documented fields, validation, round trips."""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import json
+
+import numpy as np
+import pytest
+
+import chaos_naf.config as config_module
+from chaos_naf.config import METHODS, Config
+
+
+def test_defaults_are_the_papers_table():
+    c = Config()
+    paper = dict(buffer_size=1_000_000, batch_size=64, learning_rate=1.25e-3, beta=0.01, gamma=0.99,
+                 m1=0.08, m2=0.18, q=20.0, steps_per_behaviour=10800, updates_per_round=2,
+                 update_interval=80, hidden=(32, 32, 32), mu_scale=2.0, eps=0.02, p=1,
+                 region_half_width=1.0, b=0.008, eta=-0.8, method="paper", td_target_clip=None)
+    for name, value in paper.items():
+        assert getattr(c, name) == value, name
+
+
+def test_every_field_has_a_docstring_in_the_source():
+    tree = ast.parse(inspect.getsource(config_module))
+    cls = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Config")
+    documented = {}
+    body = cls.body
+    for i, node in enumerate(body):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            following = body[i + 1] if i + 1 < len(body) else None
+            ok = (isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
+                  and isinstance(following.value.value, str) and following.value.value.strip())
+            documented[node.target.id] = bool(ok)
+    fields = {f.name for f in dataclasses.fields(Config)}
+    assert set(documented) == fields
+    missing = sorted(name for name, ok in documented.items() if not ok)
+    assert not missing, f"fields without a docstring: {missing}"
+
+
+def test_fields_not_in_the_paper_say_so():
+    """Every default that is not the paper's carries "Not in the paper" (or "ours") in its docstring."""
+    tree = ast.parse(inspect.getsource(config_module))
+    cls = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Config")
+    docs = {}
+    for i, node in enumerate(cls.body[:-1]):
+        if isinstance(node, ast.AnnAssign) and isinstance(cls.body[i + 1], ast.Expr):
+            docs[node.target.id] = cls.body[i + 1].value.value
+    for name in ("observe_initial", "observe_steps", "region_seed", "behaviours", "learning_starts",
+                 "ou_theta", "ou_sigma", "init_low", "start_burn_in", "td_target_clip", "eval_starts",
+                 "final_eval_starts", "eval_grid"):
+        assert "not in the paper" in docs[name].lower(), name
+
+
+BAD_VALUES = [
+    ("observe_initial", 0), ("observe_steps", -1), ("buffer_size", 0), ("batch_size", 0),
+    ("batch_size", 64.0), ("steps_per_behaviour", 0), ("updates_per_round", 0), ("update_interval", 0),
+    ("behaviours", 0), ("eval_starts", 0), ("final_eval_starts", 0), ("eval_grid", 0), ("probe_steps", 0),
+    ("behaviours", True), ("eps", 0.0), ("eps", -0.02), ("eps", np.nan), ("region_half_width", 0.0),
+    ("m1", 0.0), ("m2", -0.18), ("q", 0.0), ("q", np.inf), ("learning_rate", 0.0), ("mu_scale", 0.0),
+    ("p", 3), ("p", 0), ("beta", 0.0), ("beta", 1.5), ("ou_theta", 0.0), ("ou_theta", 2.0),
+    ("gamma", 1.0), ("gamma", -0.1), ("ou_sigma", -0.2), ("ou_sigma", np.nan), ("method", "magic"),
+    ("learning_starts", 0), ("learning_starts", 1.5),
+]
+
+
+@pytest.mark.parametrize("name, value", BAD_VALUES)
+def test_bad_values_raise_naming_the_field(name, value):
+    with pytest.raises(ValueError, match=name):
+        Config(**{name: value})
+    with pytest.raises(ValueError, match=name):
+        Config().replace(**{name: value})
+
+
+def test_all_problems_are_reported_at_once():
+    with pytest.raises(ValueError) as info:
+        Config(batch_size=0, gamma=1.0)
+    assert "batch_size" in str(info.value) and "gamma" in str(info.value)
+
+
+@pytest.mark.parametrize("p", [1, 2, np.inf, float("inf")])
+def test_good_norms_accepted(p):
+    assert Config(p=p).p == p
+
+
+def test_replace_checks_unknown_fields():
+    c = Config()
+    assert c.replace(batch_size=32).batch_size == 32 and c.batch_size == 64
+    with pytest.raises(ValueError, match="unknown Config fields: bogus"):
+        c.replace(bogus=1)
+
+
+def test_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Config().batch_size = 3
+
+
+@pytest.mark.parametrize("changes", [{}, {"p": np.inf}, {"p": 2, "td_target_clip": 0.0, "method": "bias-removal"},
+                                     {"hidden": (16, 8), "init_low": (-2.0, -1.0), "probe_offsets": (0.1,)}])
+def test_dict_round_trip_including_json(changes):
+    c = Config(**changes)
+    assert Config.from_dict(c.to_dict()) == c
+    text = json.dumps(c.to_dict())  # p = inf must be JSON-safe
+    assert "Infinity" not in text
+    back = Config.from_dict(json.loads(text))
+    assert back == c
+    assert back.fingerprint() == c.fingerprint()
+    assert isinstance(back.hidden, tuple) and isinstance(back.init_low, tuple)
+
+
+def test_to_dict_writes_inf_as_text():
+    assert Config(p=np.inf).to_dict()["p"] == "inf"
+    assert Config().to_dict()["p"] == 1
+
+
+def test_from_dict_ignores_unknown_keys_and_validates():
+    data = Config().to_dict()
+    data["something_new"] = 3
+    assert Config.from_dict(data) == Config()
+    data["gamma"] = 2.0
+    with pytest.raises(ValueError, match="gamma"):
+        Config.from_dict(data)
+
+
+def test_fingerprint_distinguishes_configs():
+    assert Config().fingerprint() == Config().fingerprint()
+    assert Config().fingerprint() != Config(gamma=0.98).fingerprint()
+
+
+def test_methods_listed():
+    assert "paper" in METHODS and all(isinstance(v, str) and v for v in METHODS.values())
