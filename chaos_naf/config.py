@@ -7,7 +7,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Config", "METHODS"]
+__all__ = ["Config", "METHODS", "METHOD_SETTINGS"]
+
+#: Settings each method changes from the defaults (the paper's method changes nothing).
+METHOD_SETTINGS = {
+    "paper": {},
+    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20},
+}
 
 #: Training methods selectable with ``train --method``: name → one-line description.
 METHODS = {
@@ -148,6 +154,15 @@ class Config:
             problems.append(f"learning_starts must be a positive integer; got {self.learning_starts!r}")
         if problems:
             raise ValueError("; ".join(problems))
+
+    @classmethod
+    def for_method(cls, method: str = "paper", **overrides) -> "Config":
+        """The configuration of a method of :data:`METHODS`: its :data:`METHOD_SETTINGS`, then
+        ``overrides``. ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets
+        clipped to <= 0 for 20 behaviours, settings a prototype found to capture reliably."""
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+        return cls(**{**METHOD_SETTINGS[method], **overrides, "method": method})
 
     def replace(self, **changes) -> "Config":
         """A copy with some fields changed (and checked again)."""

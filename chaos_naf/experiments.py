@@ -1,0 +1,30 @@
+"""The runs the book shows, defined once so that every chapter reads the same cached results."""
+from __future__ import annotations
+
+from .cache import cached_train
+from .config import Config
+from .trainer import TrainingResult
+
+__all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run"]
+
+#: 100 learners, as the paper's learning curve (Fig. 6).
+BOOK_SEEDS = tuple(range(100))
+
+
+def paper_config() -> Config:
+    """The paper's Algorithm 1 with its defaults, 40 behaviours (M is not in the paper; the
+    capture fraction has settled by then, and 40 keeps the book's build within its budget)."""
+    return Config.for_method("paper", behaviours=40)
+
+
+def improved_config() -> Config:
+    """Our model-free improvement (``bias-removal``) with its 20 behaviours."""
+    return Config.for_method("bias-removal")
+
+
+def paper_run(cache_dir="_cache", progress: bool = True) -> TrainingResult:
+    return cached_train(paper_config(), BOOK_SEEDS, cache_dir, progress)
+
+
+def improved_run(cache_dir="_cache", progress: bool = True) -> TrainingResult:
+    return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress)
