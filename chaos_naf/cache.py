@@ -57,10 +57,12 @@ def _save(result: TrainingResult, path: Path) -> None:
     arrays = {f"history/{k}": v for k, v in result.history.items()}
     arrays.update({f"final/{k}": np.asarray(v) for k, v in result.final.items()})
     arrays.update({f"param/{i}": p.detach().cpu().numpy() for i, p in enumerate(result.network.params)})
-    if result.bias is not None:
-        arrays["bias"] = result.bias
-        arrays["fixed_point_estimates"] = result.fixed_point_estimates
-    meta = {"seeds": result.seeds, "wall_time_s": result.wall_time_s, "region": result.task.region.to_dict()}
+    for name in ("bias", "fixed_point_estimates", "self_check_passed"):
+        if getattr(result, name) is not None:
+            arrays[name] = getattr(result, name)
+    arrays["attempts"] = result.attempts
+    meta = {"seeds": result.seeds, "trained_seeds": result.trained_seeds, "wall_time_s": result.wall_time_s,
+            "region": result.task.region.to_dict()}
     arrays["meta"] = np.array(json.dumps(meta))
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
@@ -85,7 +87,8 @@ def _load(path: Path, config: Config) -> TrainingResult:
         network.load_learner_params(params)
         history = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("history/")}
         final = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("final/")}
-        bias = data["bias"] if "bias" in data.files else None
-        estimates = data["fixed_point_estimates"] if "fixed_point_estimates" in data.files else None
+        optional = {name: data[name] for name in ("bias", "fixed_point_estimates", "self_check_passed")
+                    if name in data.files}
+        attempts = data["attempts"]
     return TrainingResult(config, meta["seeds"], task, network, history, final, meta["wall_time_s"],
-                          bias, estimates)
+                          attempts=attempts, trained_seeds=meta["trained_seeds"], **optional)

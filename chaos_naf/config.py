@@ -12,7 +12,7 @@ __all__ = ["Config", "METHODS", "METHOD_SETTINGS"]
 #: Settings each method changes from the defaults (the paper's method changes nothing).
 METHOD_SETTINGS = {
     "paper": {},
-    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20},
+    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "retrain_attempts": 2},
 }
 
 #: Training methods selectable with ``train --method``: name → one-line description.
@@ -119,6 +119,12 @@ class Config:
     """``bias-removal`` only: constant input offsets of the closed-loop fixed-point probe."""
     probe_spacings: tuple = (0.01, 0.001)
     """``bias-removal`` only: spacing of the re-probes around the current estimate, one stage each."""
+    self_check_runs: int = 5
+    """``bias-removal`` only: greedy runs from random starts in the self-check. A learner passes
+    when every run ends in D with |u| < 1e-3; it needs no knowledge of the true fixed point."""
+    retrain_attempts: int = 0
+    """``bias-removal`` only: how often a learner that fails its self-check is trained again from a
+    fresh seed (``seed + 1000003 * attempt``); 2 in :data:`METHOD_SETTINGS`."""
     probe_steps: int = 10000
     """``bias-removal`` only: steps each probe is allowed to settle."""
 
@@ -129,7 +135,7 @@ class Config:
         problems = []
         positive_ints = ("observe_initial", "observe_steps", "buffer_size", "batch_size",
                          "steps_per_behaviour", "updates_per_round", "update_interval", "behaviours",
-                         "eval_starts", "final_eval_starts", "eval_grid", "probe_steps")
+                         "eval_starts", "final_eval_starts", "eval_grid", "probe_steps", "self_check_runs")
         for name in positive_ints:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
@@ -150,6 +156,8 @@ class Config:
             problems.append(f"ou_sigma must be a number >= 0; got {self.ou_sigma!r}")
         if self.method not in METHODS:
             problems.append(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
+        if not isinstance(self.retrain_attempts, (int, np.integer)) or self.retrain_attempts < 0:
+            problems.append(f"retrain_attempts must be an integer >= 0; got {self.retrain_attempts!r}")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 1:
             problems.append(f"learning_starts must be a positive integer; got {self.learning_starts!r}")
         if problems:

@@ -25,11 +25,16 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from tqdm.auto import tqdm
+import torch
+from tqdm import tqdm
 
 from .evaluate import rollout
 
-__all__ = ["ProbeResult", "probe_settled_points", "fixed_point_from_settled", "remove_bias"]
+__all__ = ["ProbeResult", "probe_settled_points", "fixed_point_from_settled", "remove_bias", "self_check",
+           "retrain_failures", "RETRAIN_SEED_STRIDE"]
+
+#: A retrained learner's seed is ``seed + RETRAIN_SEED_STRIDE * attempt``.
+RETRAIN_SEED_STRIDE = 1_000_003
 
 
 class ProbeResult(NamedTuple):
@@ -138,7 +143,7 @@ def _greedy_with_bias(result) -> dict:
     """The final greedy metrics of :func:`~chaos_naf.trainer.train` for the bias-removed policy."""
     from .trainer import LearnerStreams, _Learners
 
-    streams = [LearnerStreams(seed) for seed in result.seeds]
+    streams = [LearnerStreams(seed) for seed in result.trained_seeds]
     learners = _Learners.__new__(_Learners)
     learners.config, learners.task, learners.streams = result.config, result.task, streams
     learners.network = _BiasedPolicy(result.network, result.bias)
@@ -157,3 +162,55 @@ class _BiasedPolicy:
 
     def __getattr__(self, name):
         return getattr(self._network, name)
+
+
+def self_check(result) -> np.ndarray:
+    """Truth-free check per learner (E,): in ``config.self_check_runs`` greedy runs of the
+    bias-removed controller from random starts on the attractor, does every run end in D with
+    ``|u| < 1e-3``? Uses the learner's own ``check`` stream, so it does not depend on E."""
+    from .evaluate import random_starts
+    from .trainer import LearnerStreams
+
+    config, (system, region, reward, _) = result.config, result.task
+    streams = [LearnerStreams(seed) for seed in result.trained_seeds]
+    starts = random_starts(system, [s.check for s in streams], config.self_check_runs, config.init_low,
+                           config.init_high, config.start_burn_in)
+    policy = _BiasedPolicy(result.network, result.bias)
+    run = rollout(system, region, reward, policy.act, starts, config.steps_per_behaviour)
+    held = region.contains(run.final_state) & (np.abs(run.final_input).max(axis=-1) < 1e-3)
+    return held.all(axis=1)
+
+
+def retrain_failures(result, train_again, progress: bool = True) -> None:
+    """Bias removal, then up to ``config.retrain_attempts`` rounds in which every learner that fails
+    :func:`self_check` is trained again from a fresh seed (``train_again(seeds)`` returns a
+    TrainingResult for those seeds) and replaces its failed network, in place."""
+    remove_bias(result, progress)
+    result.self_check_passed = self_check(result)
+    for attempt in range(1, result.config.retrain_attempts + 1):
+        failed = np.flatnonzero(~result.self_check_passed)
+        if failed.size == 0:
+            break
+        seeds = [result.seeds[i] + RETRAIN_SEED_STRIDE * attempt for i in failed]
+        retry = train_again(seeds)
+        remove_bias(retry, progress)
+        retry.self_check_passed = self_check(retry)
+        _replace_learners(result, failed, retry)
+        result.attempts[failed] += 1
+        result.wall_time_s += retry.wall_time_s
+
+
+def _replace_learners(result, rows: np.ndarray, retry) -> None:
+    with torch.no_grad():
+        for own, new in zip(result.network.params, retry.network.params):
+            own[rows] = new.detach().to(own.device)
+    result.network.weights_changed()
+    for key, values in retry.history.items():
+        result.history[key][:, rows] = values
+    for key, values in retry.final.items():
+        result.final[key][rows] = values
+    result.bias[rows] = retry.bias
+    result.fixed_point_estimates[rows] = retry.fixed_point_estimates
+    result.self_check_passed[rows] = retry.self_check_passed
+    for row, seed in zip(rows, retry.seeds):
+        result.trained_seeds[row] = seed

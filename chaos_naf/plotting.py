@@ -141,6 +141,18 @@ def plot_learning_curve(curves, confidence: float = 0.99, ax=None, label: str | 
     return fig
 
 
+def _one_series(name: str, values) -> np.ndarray:
+    """``values`` of shape (K, ..., d) with unit middle axes as (K, d); anything else is an error."""
+    values = np.asarray(values, dtype=float)
+    if values.ndim == 1:
+        return values[:, None]
+    middle = values.shape[1:-1]
+    if int(np.prod(middle)) != 1:
+        raise ValueError(f"{name} of shape {values.shape} holds several series; select one learner "
+                         "and one start, e.g. trajectory[:, i, b]")
+    return values.reshape(values.shape[0], values.shape[-1])
+
+
 def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_k$"), axes=None):
     """Fig. 7: the states ``trajectory`` (K+1, n) and the inputs ``inputs`` (K, m) against k, one
     panel per state component and one for u. Leading or trailing unit axes (e.g. a single learner
@@ -148,10 +160,8 @@ def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_
     are dashed lines and the steps where the state lies in D are shaded. Returns the Figure."""
     import matplotlib.pyplot as plt
 
-    trajectory = np.asarray(trajectory, dtype=float)
-    inputs = np.asarray(inputs, dtype=float)
-    trajectory = trajectory.reshape(trajectory.shape[0], -1)
-    inputs = inputs.reshape(inputs.shape[0], -1)
+    trajectory = _one_series("trajectory", trajectory)
+    inputs = _one_series("inputs", inputs)
     if inputs.shape[0] not in (trajectory.shape[0], trajectory.shape[0] - 1):
         raise ValueError(f"inputs ({inputs.shape[0]} steps) do not fit the trajectory "
                          f"({trajectory.shape[0]} states)")

@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from .buffer import Batch, ReplayBuffers
 from .config import Config
@@ -26,10 +26,11 @@ HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "ca
 
 class LearnerStreams:
     """Independent random streams of one learner, all spawned from its seed: network initialisation,
-    starts, exploration noise, replay sampling and evaluation starts. Nothing a learner draws
+    starts, exploration noise, replay sampling, evaluation starts and the self-check of the
+    ``bias-removal`` method. Nothing a learner draws
     depends on another learner, so learner i's run does not depend on E."""
 
-    NAMES = ("init", "start", "noise", "replay", "eval")
+    NAMES = ("init", "start", "noise", "replay", "eval", "check")
 
     def __init__(self, seed: int):
         if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -87,6 +88,15 @@ class TrainingResult:
     wall_time_s: float
     bias: np.ndarray = field(default=None)  #: (E, m) input offset removed by the ``bias-removal`` method
     fixed_point_estimates: np.ndarray = field(default=None)  #: (E, n) closed-loop estimates (bias-removal)
+    self_check_passed: np.ndarray = field(default=None)  #: (E,) bias-removal's truth-free self-check
+    attempts: np.ndarray = field(default=None)       #: (E,) trainings per learner (1 + retrainings)
+    trained_seeds: list = field(default=None)        #: the seed each learner's final network was trained from
+
+    def __post_init__(self):
+        if self.attempts is None:
+            self.attempts = np.ones(len(self.seeds), dtype=np.int64)
+        if self.trained_seeds is None:
+            self.trained_seeds = list(self.seeds)
 
 
 class _Learners:
@@ -208,9 +218,19 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
         raise ValueError("train needs at least one seed")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct; got {list(seeds)}")
-    started = time.perf_counter()
     streams = [LearnerStreams(seed) for seed in seeds]
     task = task if task is not None else make_task(config)                 # line 4
+    result = _train_ensemble(config, streams, task, progress)
+    if config.method == "bias-removal":
+        from .improvement import retrain_failures
+        retrain_failures(result, lambda retry_seeds: _train_ensemble(
+            config, [LearnerStreams(seed) for seed in retry_seeds], task, progress), progress)
+    return result
+
+
+def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Task, progress: bool) -> TrainingResult:
+    started = time.perf_counter()
+    seeds = [s.seed for s in streams]
     learners = _Learners(config, task, streams)                             # lines 1–3
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
     bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
@@ -228,9 +248,4 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
         bar.set_postfix(capture=f"{np.nanmean(metrics['capture_fraction']):.2f}",
                         reward=f"{np.nanmean(metrics['mean_reward']):.4f}")
     final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
-    result = TrainingResult(config, [int(s) for s in seeds], task, learners.network, history, final,
-                            time.perf_counter() - started)
-    if config.method == "bias-removal":
-        from .improvement import remove_bias
-        remove_bias(result, progress=progress)
-    return result
+    return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started)

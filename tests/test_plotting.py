@@ -82,6 +82,15 @@ def test_plot_time_response_returns_figure():
     assert isinstance(fig, Figure) and len(fig.axes) == 3
     with pytest.raises(ValueError, match="do not fit"):
         plotting.plot_time_response(trajectory, np.zeros((5, 1)))
+    with pytest.raises(ValueError, match="several series"):
+        plotting.plot_time_response(np.zeros((21, 2, 1, 2)), np.zeros((20, 2, 1, 1)))
+
+
+def test_legend_enlarges_scatter_markers():
+    fig, ax = plt.subplots()
+    ax.scatter([0, 1], [0, 1], s=0.01, label="dots")
+    result = plotting.legend(ax, marker_size=30.0)
+    assert result.legend_handles[0].get_sizes()[0] == 30.0
 
 
 def test_plot_control_map_accepts_functions_and_networks():

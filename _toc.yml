@@ -1,0 +1,14 @@
+# Table of contents: the intro page, then the chapters in reading order. Chapters are numbered,
+# so the book's own figures read "Fig. 2.1" and never clash with the paper's "Fig. 5".
+format: jb-book
+root: book/intro
+options:
+  numbered: true
+chapters:
+  - file: book/01_gumowski_mira
+  - file: book/02_region_estimation
+  - file: book/03_naf_architecture
+  - file: book/04_training
+  - file: book/05_learned_controller
+  - file: book/06_reproduction_report
+  - file: book/07_beyond_the_paper
