@@ -23,17 +23,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import METHODS, Config
+from .config import METHOD_SETTINGS, METHODS, Config
 
-__all__ = ["main", "build_parser", "METHOD_DEFAULTS"]
+__all__ = ["main", "build_parser"]
 
 PROG = "chaos-naf"
-
-#: Config settings a method implies unless given on the command line (see METHODS' descriptions).
-METHOD_DEFAULTS = {
-    "paper": {},
-    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0},
-}
 
 #: Final metrics of each learner that summary.json aggregates (mean and 99% t-interval).
 FINAL_METRICS = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point",
@@ -143,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     method_lines = "\n".join(f"  {name:<14}{text}" for name, text in METHODS.items())
     implied = "\n".join(f"  {name:<14}" + ", ".join(f"{k}={v}" for k, v in values.items())
-                        for name, values in METHOD_DEFAULTS.items() if values)
+                        for name, values in METHOD_SETTINGS.items() if values)
     train = commands.add_parser(
         "train", help="train E learners with Algorithm 1 and write their controllers",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -151,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "DIR/controllers/learner_XXX.pt and DIR/summary.json.",
         epilog=f"methods (--method):\n{method_lines}\n\nsettings a method implies unless given:\n{implied}")
     train.add_argument("--learners", "-E", type=_positive_int, metavar="E", default=1, help="number of learners E (default 1)")
-    train.add_argument("--episodes", "-M", type=_positive_int, metavar="M", help=f"behaviours M (default {Config.behaviours})")
+    train.add_argument("--episodes", "-M", type=_positive_int, metavar="M",
+                       help=f"behaviours M (default {Config.behaviours}, or the method's setting below)")
     train.add_argument("--seed", "-S", type=_nonnegative_int, metavar="S", default=0, help="first seed S (default 0)")
     train.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist, "
                                                                                "or be empty)")
@@ -179,10 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help=f"greedy starts of the final evaluation (default {Config.final_eval_starts})")
     learning.add_argument("--probe-steps", type=_positive_int,
                           help=f"bias-removal: steps per closed-loop probe (default {Config.probe_steps})")
+    learning.add_argument("--retrain-attempts", type=_nonnegative_int, metavar="A",
+                          help="bias-removal: retrainings of a learner that fails its self-check "
+                               f"(default {METHOD_SETTINGS.get('bias-removal', {}).get('retrain_attempts', 0)})")
     learning.add_argument("--device", help="torch device: cpu (default) or cuda")
-    learning.add_argument("--threads", type=_positive_int, default=1, metavar="N",
-                          help="torch CPU threads (default 1: the per-step tensors are tiny, and on a busy "
-                               "machine more threads only contend; 2 threads ran ~10x slower under load)")
     _add_region_options(train, "--region-seed")
 
     evaluate = commands.add_parser("evaluate", help="run the controllers of a training folder greedily",
@@ -201,11 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _config_from(args, **fixed) -> Config:
     fields = ("eps", "p", "region_seed", "observe_initial", "observe_steps", "region_half_width", "ou_sigma",
               "ou_theta", "steps_per_behaviour", "update_interval", "updates_per_round", "learning_rate",
-              "batch_size", "gamma", "eval_starts", "final_eval_starts", "probe_steps", "device")
-    changes = dict(fixed)
-    method = changes.get("method")
-    if method is not None:
-        changes.update(METHOD_DEFAULTS.get(method, {}))
+              "batch_size", "gamma", "eval_starts", "final_eval_starts", "probe_steps", "retrain_attempts",
+              "device")
+    changes = {k: v for k, v in fixed.items() if v is not None}
+    method = changes.pop("method", "paper")
     for name in fields:
         value = getattr(args, name, None)
         if value is not None:
@@ -214,7 +208,7 @@ def _config_from(args, **fixed) -> Config:
     if clip is not _UNSET:
         changes["td_target_clip"] = clip
     try:
-        return Config(**changes)
+        return Config.for_method(method, **changes)   # the method's settings, then the flags given
     except ValueError as error:
         raise CliError(f"invalid configuration: {error}") from None
 
@@ -265,6 +259,8 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
     probe = parent
     while not probe.exists():
         probe = probe.parent
+    if not probe.is_dir():
+        raise CliError(f"--out {str(out)!r}: cannot create it ({str(probe)!r} is not a folder)")
     if not os.access(probe, os.W_OK):
         raise CliError(f"--out {str(out)!r}: cannot create it (no write permission in {str(probe)!r})")
 
@@ -342,6 +338,12 @@ def _learner_rows(result, controllers: list[str]) -> list[dict]:
             row["bias"] = np.asarray(result.bias[i]).tolist()
         if result.fixed_point_estimates is not None:
             row["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i]).tolist()
+        if getattr(result, "self_check_passed", None) is not None:
+            row["self_check_passed"] = bool(result.self_check_passed[i])
+        if getattr(result, "attempts", None) is not None:
+            row["attempts"] = int(result.attempts[i])
+        if getattr(result, "trained_seeds", None) is not None:
+            row["trained_seed"] = int(result.trained_seeds[i])
         rows.append(row)
     return rows
 
@@ -350,8 +352,8 @@ def _cmd_train(args) -> int:
     from . import __version__
 
     out: Path = args.out
-    episodes = args.episodes if args.episodes is not None else Config.behaviours
-    config = _config_from(args, behaviours=episodes, method=args.method)
+    config = _config_from(args, behaviours=args.episodes, method=args.method)
+    episodes = config.behaviours
     if config.device != "cpu":
         import torch
         try:
@@ -368,14 +370,7 @@ def _cmd_train(args) -> int:
     from .controller import Controller
     from .trainer import train
 
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(args.threads)
-    try:
-        result = train(config, seeds, progress=not args.quiet)
-    finally:
-        torch.set_num_threads(threads)
+    result = train(config, seeds, progress=not args.quiet)  # train() runs torch on one CPU thread
 
     out.resolve().parent.mkdir(parents=True, exist_ok=True)
     temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
@@ -586,6 +581,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `chaos-naf estimate --json | head -c 100`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

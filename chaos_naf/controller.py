@@ -190,6 +190,11 @@ class Controller:
             "mu_scale": float(config.mu_scale),
             "bias": None if bias is None else bias.tolist(),
         }
+        for key, name in (("trained_seeds", "trained_seed"), ("attempts", "attempts"),
+                          ("self_check_passed", "self_check_passed")):
+            values = getattr(result, key, None)
+            if values is not None:
+                metadata[name] = values[i]
         if getattr(result, "fixed_point_estimates", None) is not None:
             metadata["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i], dtype=float).tolist()
         if getattr(result, "final", None):

@@ -219,12 +219,19 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct; got {list(seeds)}")
     streams = [LearnerStreams(seed) for seed in seeds]
-    task = task if task is not None else make_task(config)                 # line 4
-    result = _train_ensemble(config, streams, task, progress)
-    if config.method == "bias-removal":
-        from .improvement import retrain_failures
-        retrain_failures(result, lambda retry_seeds: _train_ensemble(
-            config, [LearnerStreams(seed) for seed in retry_seeds], task, progress), progress)
+    threads = torch.get_num_threads()
+    if torch.device(config.device).type == "cpu":
+        # The tensors are tiny: extra threads only contend, 10-40x slower on a loaded machine.
+        torch.set_num_threads(1)
+    try:
+        task = task if task is not None else make_task(config)             # line 4
+        result = _train_ensemble(config, streams, task, progress)
+        if config.method == "bias-removal":
+            from .improvement import retrain_failures
+            retrain_failures(result, lambda retry_seeds: _train_ensemble(
+                config, [LearnerStreams(seed) for seed in retry_seeds], task, progress), progress)
+    finally:
+        torch.set_num_threads(threads)
     return result
 
 
@@ -245,7 +252,9 @@ def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Tas
                     "steady_abs_u", "max_value", "max_P"):
             if key in metrics:
                 history[key][episode] = metrics[key]
-        bar.set_postfix(capture=f"{np.nanmean(metrics['capture_fraction']):.2f}",
-                        reward=f"{np.nanmean(metrics['mean_reward']):.4f}")
+        if progress:
+            rewards = metrics["mean_reward"][np.isfinite(metrics["mean_reward"])]
+            bar.set_postfix(capture=f"{np.mean(metrics['capture_fraction']):.2f}",
+                            reward=f"{rewards.mean():.4f}" if rewards.size else "n/a")
     final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
     return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started)

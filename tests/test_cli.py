@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from chaos_naf import cli
-from chaos_naf.config import METHODS
+from chaos_naf.config import METHODS, Config
 from chaos_naf.controller import Controller
 
 #: Region estimation small enough for tests (a fraction of a second).
@@ -162,14 +162,23 @@ def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the trainer's progress text on all-NaN rewards
 def test_bias_removal_method_implies_its_settings(tmp_path):
     out = tmp_path / "run"
-    assert cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--probe-steps", "50", "--method",
-                     "bias-removal", "--out", str(out)]) == 0
+    without_episodes = [a for k, a in enumerate(TINY_TRAIN) if "-M" not in TINY_TRAIN[max(k - 1, 0):k + 1]]
+    assert "-M" not in without_episodes and len(without_episodes) == len(TINY_TRAIN) - 2
+    assert cli.main(["train", *without_episodes, "-E", "1", "--probe-steps", "50", "--retrain-attempts", "1",
+                     "--method", "bias-removal", "--out", str(out)]) == 0   # the method's own behaviours
     summary = _strict_json((out / "summary.json").read_text())
+    expected = Config.for_method("bias-removal", retrain_attempts=1)
     assert summary["config"]["method"] == "bias-removal"
-    assert summary["config"]["ou_sigma"] == 0.5 and summary["config"]["td_target_clip"] == 0.0
-    assert "bias" in summary["learners"][0]
+    assert summary["config"]["ou_sigma"] == expected.ou_sigma and summary["config"]["td_target_clip"] == 0.0
+    assert summary["config"]["behaviours"] == expected.behaviours == summary["episodes"]
+    assert summary["config"]["retrain_attempts"] == 1
+    row = summary["learners"][0]
+    assert {"bias", "fixed_point_estimate", "self_check_passed", "attempts", "trained_seed"} <= set(row)
+    assert len(row["learning_curve"]) == expected.behaviours
+    assert row["attempts"] in (1, 2)
 
 
 # ---------------------------------------------------------------------------------------- evaluate
