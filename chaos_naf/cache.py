@@ -57,7 +57,7 @@ def _save(result: TrainingResult, path: Path) -> None:
     arrays = {f"history/{k}": v for k, v in result.history.items()}
     arrays.update({f"final/{k}": np.asarray(v) for k, v in result.final.items()})
     arrays.update({f"param/{i}": p.detach().cpu().numpy() for i, p in enumerate(result.network.params)})
-    for name in ("bias", "fixed_point_estimates", "self_check_passed"):
+    for name in ("bias", "fixed_point_estimates", "self_check_passed", "first_attempt_capture"):
         if getattr(result, name) is not None:
             arrays[name] = getattr(result, name)
     arrays["attempts"] = result.attempts
@@ -87,7 +87,8 @@ def _load(path: Path, config: Config) -> TrainingResult:
         network.load_learner_params(params)
         history = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("history/")}
         final = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("final/")}
-        optional = {name: data[name] for name in ("bias", "fixed_point_estimates", "self_check_passed")
+        optional = {name: data[name] for name in ("bias", "fixed_point_estimates", "self_check_passed",
+                                                  "first_attempt_capture")
                     if name in data.files}
         attempts = data["attempts"]
     return TrainingResult(config, meta["seeds"], task, network, history, final, meta["wall_time_s"],

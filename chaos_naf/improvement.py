@@ -187,6 +187,7 @@ def retrain_failures(result, train_again, progress: bool = True) -> None:
     TrainingResult for those seeds) and replaces its failed network, in place."""
     remove_bias(result, progress)
     result.self_check_passed = self_check(result)
+    result.first_attempt_capture = result.final["capture_fraction"].copy()
     for attempt in range(1, result.config.retrain_attempts + 1):
         failed = np.flatnonzero(~result.self_check_passed)
         if failed.size == 0:

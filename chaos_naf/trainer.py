@@ -91,6 +91,7 @@ class TrainingResult:
     self_check_passed: np.ndarray = field(default=None)  #: (E,) bias-removal's truth-free self-check
     attempts: np.ndarray = field(default=None)       #: (E,) trainings per learner (1 + retrainings)
     trained_seeds: list = field(default=None)        #: the seed each learner's final network was trained from
+    first_attempt_capture: np.ndarray = field(default=None)  #: (E,) final capture fraction before any retraining
 
     def __post_init__(self):
         if self.attempts is None:
