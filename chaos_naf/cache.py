@@ -34,11 +34,16 @@ def _source_digest() -> str:
     return digest.hexdigest()
 
 
+#: Digest of the package source as imported: the code that runs is the code that was imported,
+#: so an edit made while a process runs must not give its results the edited code's key.
+_SOURCE_DIGEST = _source_digest()
+
+
 def cache_key(config: Config, seeds: Sequence[int]) -> str:
     """The hash that names a cached training result."""
     text = json.dumps({"config": config.fingerprint(), "seeds": [int(s) for s in seeds],
                        "numpy": np.__version__, "torch": torch.__version__, "version": __version__,
-                       "source": _source_digest()}, sort_keys=True)
+                       "source": _SOURCE_DIGEST}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 

@@ -76,9 +76,10 @@ def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarr
     span = np.ptp(t)
     if span <= 0:
         return None
+    t = t / span  # unit spread: the re-probes span ~1e-3, and a raw quadratic fit is ill-conditioned
     u_fit = np.polyfit(t, inputs[:, 0], 2)
     candidates = [r.real for r in np.roots(u_fit) if abs(r.imag) < 1e-12]
-    candidates = [r for r in candidates if t.min() - span <= r <= t.max() + span]
+    candidates = [r for r in candidates if t.min() - 1.0 <= r <= t.max() + 1.0]
     if not candidates and u_fit[0] != 0:
         candidates = [-u_fit[1] / (2 * u_fit[0])]               # the parabola only touches zero
     if not candidates:
