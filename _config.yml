@@ -72,6 +72,7 @@ sphinx:
     - sphinx_togglebutton
   config:
     nb_execution_raise_on_error: true   # same as execute.raise_on_error, set at the Sphinx level too
+    nb_render_markdown_format: myst     # Markdown outputs of cells (the report's tables) are rendered as MyST
     nb_execution_show_tb: true
     bibtex_reference_style: author_year
     numfig: true
