@@ -22,6 +22,7 @@ The fix uses only black-box runs of the plant:
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -77,7 +78,15 @@ def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarr
     if span <= 0:
         return None
     t = t / span  # unit spread: the re-probes span ~1e-3, and a raw quadratic fit is ill-conditioned
-    u_fit = np.polyfit(t, inputs[:, 0], 2)
+    with warnings.catch_warnings():
+        # Fewer than 3 distinct settled points (probes that settled on the same point) leave the
+        # quadratic undetermined: no estimate rather than an arbitrary one.
+        warnings.simplefilter("error", np.exceptions.RankWarning)
+        try:
+            u_fit = np.polyfit(t, inputs[:, 0], 2)
+            coordinate_fits = [np.polyfit(t, states[:, i], 2) for i in range(states.shape[1])]
+        except np.exceptions.RankWarning:
+            return None
     candidates = [r.real for r in np.roots(u_fit) if abs(r.imag) < 1e-12]
     candidates = [r for r in candidates if t.min() - 1.0 <= r <= t.max() + 1.0]
     if not candidates and u_fit[0] != 0:
@@ -86,7 +95,7 @@ def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarr
         return None
     nearest = t[np.argmin(np.abs(inputs[:, 0]))]
     t_star = min(candidates, key=lambda r: abs(r - nearest))
-    return np.array([np.polyval(np.polyfit(t, states[:, i], 2), t_star) for i in range(states.shape[1])])
+    return np.array([np.polyval(fit, t_star) for fit in coordinate_fits])
 
 
 def _fit_each(task, probe: ProbeResult) -> np.ndarray:
