@@ -11,3 +11,4 @@ chapters:
   - file: book/04_training
   - file: book/05_learned_controller
   - file: book/06_reproduction_report
+  - file: book/07_beyond_the_paper
