@@ -127,6 +127,17 @@ def identify_affine_model(system: ControlledMap, center, radius, n_samples: int,
     return theta[:n].T.copy(), theta[n:n + m].T.copy(), theta[n + m].copy()
 
 
+def _system_matrices(A, B):
+    """``A`` (n, n) and ``B`` (n, m) as float arrays (a 1-D ``B`` is one input column)."""
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    if B.ndim == 1:
+        B = B[:, None]
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(f"A must be (n, n) and B (n, m); got {A.shape} and {B.shape}")
+    return A, B
+
+
 def dlqr_gain(A, B, Q=None, R=None) -> np.ndarray:
     """The discrete LQR gain for ``x_{k+1} = A x_k + B u_k`` and the cost ``sum x^T Q x + u^T R u``:
 
@@ -138,12 +149,7 @@ def dlqr_gain(A, B, Q=None, R=None) -> np.ndarray:
     """
     from scipy.linalg import solve_discrete_are
 
-    A = np.asarray(A, dtype=float)
-    B = np.asarray(B, dtype=float)
-    if B.ndim == 1:
-        B = B[:, None]
-    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
-        raise ValueError(f"A must be (n, n) and B (n, m); got {A.shape} and {B.shape}")
+    A, B = _system_matrices(A, B)
     n, m = B.shape
     Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float) * (np.eye(n) if np.ndim(Q) == 0 else 1.0)
     R = np.eye(m) if R is None else np.asarray(R, dtype=float) * (np.eye(m) if np.ndim(R) == 0 else 1.0)
@@ -178,12 +184,7 @@ def dfc_spectral_radius(A, B, K) -> float:
     eigenvalue 1 for every K (the difference ``x_{k-1} - x_k`` vanishes on it), so where A has an
     eigenvalue 1 no gain brings the radius below 1. Returns the radius as a float.
     """
-    A = np.asarray(A, dtype=float)
-    B = np.asarray(B, dtype=float)
-    if B.ndim == 1:
-        B = B[:, None]
-    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
-        raise ValueError(f"A must be (n, n) and B (n, m); got {A.shape} and {B.shape}")
+    A, B = _system_matrices(A, B)
     n, m = B.shape
     K = _gain(K, m, n)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
