@@ -1,8 +1,10 @@
 """A result cache for the book: chapters that need the same trained learners compute them once.
 
-The key hashes the configuration, the seeds, the versions of numpy and torch and the source of
-every module of this package, so a cached result never outlives the code or configuration that
-made it. Entries are single ``.npz`` files written atomically.
+The key hashes the configuration, the seeds, the system (its class and parameters), the versions
+of numpy and torch and the source of every module a training run executes
+(:data:`TRAINING_MODULES`), so a cached result never outlives the code or configuration that made
+it. Modules that only analyse results (baselines, plots, the command line) are not hashed: editing
+them cannot change a trained learner. Entries are single ``.npz`` files written atomically.
 """
 from __future__ import annotations
 
@@ -20,15 +22,22 @@ from . import __version__
 from .config import Config
 from .network import NAFEnsemble
 from .region import BoxRegion
+from .systems import ControlledMap
 from .task import make_task
 from .trainer import TrainingResult, train
 
-__all__ = ["cache_key", "cached_train"]
+__all__ = ["TRAINING_MODULES", "cache_key", "cached_train"]
+
+#: The package modules whose code a training run executes (``tests/test_cache.py`` checks that
+#: importing the training path loads no other module of the package).
+TRAINING_MODULES = ("__init__", "buffer", "cache", "config", "evaluate", "experiments", "improvement",
+                    "network", "noise", "region", "reward", "systems", "task", "trainer")
 
 
 def _source_digest() -> str:
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
+    for name in TRAINING_MODULES:
+        path = Path(__file__).parent / f"{name}.py"
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()
@@ -39,21 +48,36 @@ def _source_digest() -> str:
 _SOURCE_DIGEST = _source_digest()
 
 
-def cache_key(config: Config, seeds: Sequence[int]) -> str:
+def _system_fingerprint(system: ControlledMap | None) -> dict | None:
+    if system is None:
+        return None  # the config's Gumowski–Mira map (its b and eta are in the config)
+    return {"class": f"{type(system).__module__}.{type(system).__qualname__}", "name": system.name,
+            "parameters": system.parameters()}
+
+
+def cache_key(config: Config, seeds: Sequence[int], system: ControlledMap | None = None) -> str:
     """The hash that names a cached training result."""
     text = json.dumps({"config": config.fingerprint(), "seeds": [int(s) for s in seeds],
+                       "system": _system_fingerprint(system),
                        "numpy": np.__version__, "torch": torch.__version__, "version": __version__,
                        "source": _SOURCE_DIGEST}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 def cached_train(config: Config, seeds: Sequence[int], cache_dir: str | os.PathLike = "_cache",
-                 progress: bool = True) -> TrainingResult:
-    """:func:`~chaos_naf.trainer.train`, or its stored result when the same key was computed before."""
-    path = Path(cache_dir) / f"train-{cache_key(config, seeds)}.npz"
+                 progress: bool = True, system: ControlledMap | None = None) -> TrainingResult:
+    """:func:`~chaos_naf.trainer.train`, or its stored result when the same key was computed before.
+
+    ``system`` replaces the config's Gumowski–Mira map (any :class:`ControlledMap`; its region is
+    estimated from its own uncontrolled data as in :func:`~chaos_naf.task.make_task`). Its
+    :meth:`~ControlledMap.parameters` must name everything that sets its dynamics, since they are
+    part of the key.
+    """
+    path = Path(cache_dir) / f"train-{cache_key(config, seeds, system)}.npz"
     if path.exists():
-        return _load(path, config)
-    result = train(config, seeds, progress=progress)
+        return _load(path, config, system)
+    task = make_task(config, system=system) if system is not None else None
+    result = train(config, seeds, task=task, progress=progress)
     _save(result, path)
     return result
 
@@ -80,10 +104,10 @@ def _save(result: TrainingResult, path: Path) -> None:
         raise
 
 
-def _load(path: Path, config: Config) -> TrainingResult:
+def _load(path: Path, config: Config, system: ControlledMap | None) -> TrainingResult:
     with np.load(path, allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
-        task = make_task(config, region=BoxRegion.from_dict(meta["region"]))
+        task = make_task(config, system=system, region=BoxRegion.from_dict(meta["region"]))
         n_params = sum(1 for k in data.files if k.startswith("param/"))
         params = [torch.from_numpy(data[f"param/{i}"]) for i in range(n_params)]
         generators = [np.random.default_rng(0) for _ in meta["seeds"]]
