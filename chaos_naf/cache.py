@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Sequence
@@ -51,8 +52,12 @@ _SOURCE_DIGEST = _source_digest()
 def _system_fingerprint(system: ControlledMap | None) -> dict | None:
     if system is None:
         return None  # the config's Gumowski–Mira map (its b and eta are in the config)
+    module = sys.modules[type(system).__module__]
+    source = Path(module.__file__).read_bytes() if getattr(module, "__file__", None) else b""
+    # The source of the module that defines the system: a system from outside TRAINING_MODULES
+    # (a Poincare map, a user's own map) must not keep a result its edited code would not give.
     return {"class": f"{type(system).__module__}.{type(system).__qualname__}", "name": system.name,
-            "parameters": system.parameters()}
+            "parameters": system.parameters(), "source": hashlib.sha256(source).hexdigest()}
 
 
 def cache_key(config: Config, seeds: Sequence[int], system: ControlledMap | None = None) -> str:
