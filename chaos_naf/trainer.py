@@ -203,7 +203,7 @@ def _true_points(system):
 
 
 def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task | None = None,
-          progress: bool = True) -> TrainingResult:
+          progress: bool = True, initial_params: Sequence[torch.Tensor] | None = None) -> TrainingResult:
     """Algorithm 1 for ``len(seeds)`` independent learners stepped together.
 
     Each learner has its own network, target network, optimiser state, replay buffer, exploration
@@ -214,6 +214,13 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
     immediate rewards obtained within 10800 transitions after each learning episode");
     ``history["training_reward"]`` is the other reading, the mean reward of the transitions stored
     during the exploring behaviour itself.
+
+    ``initial_params`` (ours, for learning that continues on a changed plant) warm-starts the
+    learners: weight tensors in the order and shapes of :attr:`NAFEnsemble.params`, learner i in
+    row i (e.g. rows of a trained result's ``network.params``), copied into both the network and
+    the target network before the first behaviour. The optimiser state, the replay buffers and
+    the random streams start fresh. Learners that ``bias-removal`` retrains after a failed
+    self-check start from their fresh seed's initialisation, not from ``initial_params``.
     """
     if len(seeds) == 0:
         raise ValueError("train needs at least one seed")
@@ -226,7 +233,7 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
         torch.set_num_threads(1)
     try:
         task = task if task is not None else make_task(config)             # line 4
-        result = _train_ensemble(config, streams, task, progress)
+        result = _train_ensemble(config, streams, task, progress, initial_params)
         if config.method == "bias-removal":
             from .improvement import retrain_failures
             retrain_failures(result, lambda retry_seeds: _train_ensemble(
@@ -236,10 +243,14 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
     return result
 
 
-def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Task, progress: bool) -> TrainingResult:
+def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Task, progress: bool,
+                    initial_params: Sequence[torch.Tensor] | None = None) -> TrainingResult:
     started = time.perf_counter()
     seeds = [s.seed for s in streams]
     learners = _Learners(config, task, streams)                             # lines 1–3
+    if initial_params is not None:
+        learners.network.load_learner_params(initial_params)  # checks count and shapes
+        learners.target = learners.network.clone_params()     # line 3 for the warm start
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
     bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
     for episode in bar:                                                     # line 5

@@ -312,3 +312,39 @@ def test_short_training_beats_untrained_controller(paper_task):
     assert transitions[-1].max() > 10 * transitions[0].max()
     # captured states end near (1, 0), the fixed point the reward (stationarity) points to
     assert np.nanmax(result.final["final_distance_to_true_fixed_point"][good]) < 0.3
+
+
+# ------------------------------------------------------------------------------------ warm start
+def test_warm_start_from_the_seeds_own_initial_weights_is_the_default_run(tiny_config, tiny_task):
+    """Only the weights are replaced: starting from the weights a seed would draw anyway gives the
+    default run bit for bit (fresh optimiser, buffers and streams in both)."""
+    seeds = [0, 1]
+    initial = _Learners(tiny_config, tiny_task, [LearnerStreams(s) for s in seeds]).network.clone_params()
+    cold = train(tiny_config, seeds, task=tiny_task, progress=False)
+    warm = train(tiny_config, seeds, task=tiny_task, progress=False, initial_params=initial)
+    _assert_same_history(cold, warm)
+    for pa, pb in zip(cold.network.params, warm.network.params):
+        assert torch.equal(pa.detach(), pb.detach())
+
+
+def test_warm_start_with_negligible_learning_rate_keeps_the_weights(tiny_config, tiny_task):
+    """Network and target both start from ``initial_params``: with a step size far below float32
+    resolution a behaviour of updates (and soft updates) leaves the given weights as they were."""
+    trained = train(tiny_config, [5, 6], task=tiny_task, progress=False)
+    given = [p.detach().clone() for p in trained.network.params]
+    still = Config(**{**ENSEMBLE, "learning_rate": 1e-30})
+    warm = train(still, [7, 8], task=tiny_task, progress=False, initial_params=given)
+    assert np.all(np.isfinite(warm.history["td_loss"][0]))  # every learner made updates
+    for p, q in zip(warm.network.params, given):
+        assert torch.equal(p.detach(), q)
+    cold = train(still, [7, 8], task=tiny_task, progress=False)
+    assert not torch.equal(cold.network.params[0].detach(), given[0])
+
+
+def test_warm_start_rejects_mismatched_weights(tiny_config, tiny_task):
+    trained = train(tiny_config, [0, 1], task=tiny_task, progress=False)
+    one_learner = [p.detach()[:1] for p in trained.network.params]
+    with pytest.raises(ValueError, match="does not fit"):
+        train(tiny_config, [0, 1], task=tiny_task, progress=False, initial_params=one_learner)
+    with pytest.raises(ValueError, match="weight tensors"):
+        train(tiny_config, [0, 1], task=tiny_task, progress=False, initial_params=trained.network.params[:-1])
