@@ -19,6 +19,8 @@ _EXPORTS = {
     "Controller": "controller",
     "ControllerFileError": "controller",
     "GumowskiMira": "systems",
+    "Henon": "systems",
+    "Logistic": "systems",
     "ControlledMap": "systems",
     "BoxRegion": "region",
     "estimate_fixed_points": "region",

@@ -10,7 +10,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-__all__ = ["ControlledMap", "GumowskiMira"]
+__all__ = ["ControlledMap", "GumowskiMira", "Henon", "Logistic"]
 
 
 def _as_batch(name: str, value, width: int) -> np.ndarray:
@@ -21,6 +21,13 @@ def _as_batch(name: str, value, width: int) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != width:
         raise ValueError(f"{name} must have shape (N, {width}); got shape {np.shape(value)}")
     return array
+
+
+def _check_finite(**values) -> None:
+    """A clear ValueError naming the first parameter that is not a finite number."""
+    for label, value in values.items():
+        if not np.isfinite(value):
+            raise ValueError(f"{label} must be a finite number; got {value!r}")
 
 
 class ControlledMap(ABC):
@@ -78,9 +85,7 @@ class GumowskiMira(ControlledMap):
     name = "gumowski-mira"
 
     def __init__(self, b: float = 0.008, eta: float = -0.8, input_gain: float = 0.1):
-        for label, value in (("b", b), ("eta", eta), ("input_gain", input_gain)):
-            if not np.isfinite(value):
-                raise ValueError(f"{label} must be a finite number; got {value!r}")
+        _check_finite(b=b, eta=eta, input_gain=input_gain)
         self.b = float(b)
         self.eta = float(eta)
         self.input_gain = float(input_gain)
@@ -147,3 +152,97 @@ class GumowskiMira(ControlledMap):
 
     def parameters(self) -> dict:
         return {"b": self.b, "eta": self.eta, "input_gain": self.input_gain}
+
+
+class Henon(ControlledMap):
+    """The controlled Hénon map (Hénon 1976), the input added to ``x``:
+
+    ``x_{k+1} = 1 - a x_k^2 + y_k + g u_k``
+    ``y_{k+1} = b x_k``
+
+    with Hénon's ``a = 1.4``, ``b = 0.3``. Its fixed points are ``x* = (b - 1 ± sqrt((1 - b)^2 + 4a)) / 2a``,
+    ``y* = b x*``; the one in the attractor, (0.6314, 0.1894), is a hyperbolic saddle with the
+    Jacobian's eigenvalues 0.156 and -1.924, the textbook example of the OGY method.
+
+    The input gain ``g = 0.05`` is ours. The NAF's input is bounded by ``|mu| <= 2``
+    (``Config.mu_scale``), so the policy's largest kick is ``2 g = 0.1`` in ``x``: enough to cancel the
+    unstable deviation ``1.92 |x - x*|`` within about 0.05 of the fixed point, which the chaotic
+    orbit passes often. Beyond the attractor's basin the map diverges to infinity; kicks of up to
+    0.2 (the policy's bound plus exploration noise) applied at every step inside a box of
+    half-width 0.3 around the fixed point keep the orbit in the basin, larger gains or boxes do not.
+    """
+
+    state_dim = 2
+    input_dim = 1
+    name = "henon"
+
+    def __init__(self, a: float = 1.4, b: float = 0.3, input_gain: float = 0.05):
+        _check_finite(a=a, b=b, input_gain=input_gain)
+        if a <= 0:
+            raise ValueError(f"a must be positive (the quadratic term, which gives real fixed points); got {a!r}")
+        self.a = float(a)
+        self.b = float(b)
+        self.input_gain = float(input_gain)
+
+    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        xk, yk = x[:, 0], x[:, 1]
+        out = np.empty_like(x)
+        out[:, 0] = 1.0 - self.a * xk * xk + yk + self.input_gain * u[:, 0]
+        out[:, 1] = self.b * xk
+        return out
+
+    def true_fixed_points(self) -> np.ndarray:
+        """Ground truth for checking only: both roots of ``a x^2 + (1 - b) x - 1 = 0``, with
+        ``y = b x``; the attractor's saddle (the positive root) first."""
+        root = np.sqrt((1.0 - self.b) ** 2 + 4.0 * self.a)
+        x = np.array([self.b - 1.0 + root, self.b - 1.0 - root]) / (2.0 * self.a)
+        return np.stack([x, self.b * x], axis=1)
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Ground truth for checking: dF/dx = [[-2 a x, 1], [b, 0]] at a state ``x`` of shape (2,), u = 0."""
+        return np.array([[-2.0 * self.a * float(x[0]), 1.0], [self.b, 0.0]])
+
+    def parameters(self) -> dict:
+        return {"a": self.a, "b": self.b, "input_gain": self.input_gain}
+
+
+class Logistic(ControlledMap):
+    """The controlled logistic map (May 1976), a one-dimensional plant:
+
+    ``x_{k+1} = r x_k (1 - x_k) + g u_k``
+
+    with ``r = 3.9`` (chaotic). Its fixed points are 0 and ``x* = 1 - 1/r`` = 0.7436, where the
+    multiplier is ``F'(x*) = 2 - r = -1.9``: an unstable, flip-type fixed point in the attractor.
+
+    The input gain ``g = 0.02`` is ours. For ``r <= 4`` the uncontrolled map keeps [0, 1]; a state
+    pushed above 1 lands below 0 and from there diverges. In a box of half-width 0.05 around ``x*``
+    the map's values stay below ``F(x* - 0.05) = 0.829``, so kicks ``g |u|`` up to 0.17 are safe:
+    ``|u| <= 8``, the policy's bound ``|mu| <= 2`` (``Config.mu_scale``) plus the largest
+    exploration noise. The policy's own kick ``2 g = 0.04`` cancels the deviation
+    ``1.9 |x - x*|`` within 0.02 of the fixed point.
+    """
+
+    state_dim = 1
+    input_dim = 1
+    name = "logistic"
+
+    def __init__(self, r: float = 3.9, input_gain: float = 0.02):
+        _check_finite(r=r, input_gain=input_gain)
+        if not 0 < r <= 4:
+            raise ValueError(f"r must lie in (0, 4], where the map keeps [0, 1]; got {r!r}")
+        self.r = float(r)
+        self.input_gain = float(input_gain)
+
+    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.r * x * (1.0 - x) + self.input_gain * u
+
+    def true_fixed_points(self) -> np.ndarray:
+        """Ground truth for checking only: 0 and ``1 - 1/r``, the roots of ``r x (1 - x) = x``."""
+        return np.array([[0.0], [1.0 - 1.0 / self.r]])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Ground truth for checking: dF/dx = r (1 - 2x) at a state ``x`` of shape (1,), u = 0 (as a 1x1 array)."""
+        return np.array([[self.r * (1.0 - 2.0 * float(x[0]))]])
+
+    def parameters(self) -> dict:
+        return {"r": self.r, "input_gain": self.input_gain}
