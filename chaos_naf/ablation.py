@@ -18,8 +18,11 @@ ABLATIONS = {
     "clip TD <= 0": lambda M: Config.for_method("paper", behaviours=M, td_target_clip=0.0),
     "sigma 0.5 + clip": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5, td_target_clip=0.0),
     "bias removal on the paper's stage 1": lambda M: Config.for_method(
-        "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, retrain_attempts=0),
-    "sigma 0.5 + clip + bias removal": lambda M: Config.for_method("bias-removal", behaviours=M, retrain_attempts=0),
+        "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, restart_checks=(), retrain_attempts=0),
+    "sigma 0.5 + clip + bias removal": lambda M: Config.for_method(
+        "bias-removal", behaviours=M, restart_checks=(), retrain_attempts=0),
+    "... + restarts on the capture check": lambda M: Config.for_method("bias-removal", behaviours=M,
+                                                                       retrain_attempts=0),
     "... + retrain failed self-checks": lambda M: Config.for_method("bias-removal", behaviours=M),
 }
 
@@ -31,11 +34,15 @@ def ablation_config(name: str, behaviours: int) -> Config:
 
 
 def ablation_row(result) -> dict:
-    """Per-variant figures: share of learners that capture (>= 90 % of random starts), that end
+    """Per-variant figures: share of learners whose learned policy mu(s) captures the state (>= 90 %
+    of random starts) after its first training, share whose final controller captures, that end
     within 1e-3 of a true fixed point with steady |u| < 1e-3 (from >= 90 % of starts, and from
     x0 = [0.2, 1.8]), each as mean with a 99 % interval over learners, and the wall time."""
     final = result.final
     capture = final["capture_fraction"] >= 0.9
+    policy_capture = final["capture_fraction"] if result.first_attempt_policy_capture is None \
+        else result.first_attempt_policy_capture
+    policy_captures = policy_capture >= 0.9
     precise = capture & (np.nan_to_num(final["final_distance_to_true_fixed_point"], nan=1.0) < 1e-3) \
         & (np.nan_to_num(final["steady_abs_u"], nan=1.0) < 1e-3)
     ends = final["paper_start_final_state"]
@@ -43,7 +50,8 @@ def ablation_row(result) -> dict:
     end_distance = np.linalg.norm(ends[:, None, :] - truth[None], axis=-1).min(axis=1)
     from_paper_start = (end_distance < 1e-3) & (np.abs(final["paper_start_final_input"]).max(axis=1) < 1e-3)
     row = {}
-    for name, flags in (("capture", capture), ("precise", precise), ("precise from x0", from_paper_start)):
+    for name, flags in (("policy capture", policy_captures), ("capture", capture), ("precise", precise),
+                        ("precise from x0", from_paper_start)):
         mean, low, high = mean_confidence_interval(flags.astype(float))
         row[name] = (float(mean), float(low), float(high))
     row["wall_time_s"] = result.wall_time_s

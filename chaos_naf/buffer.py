@@ -57,6 +57,11 @@ class ReplayBuffers:
         self.position[learners] = (self.position[learners] + 1) % self.capacity
         self.size[learners] = np.minimum(self.size[learners] + 1, self.capacity)
 
+    def clear(self, learners: np.ndarray) -> None:
+        """Forget every transition of the given learners (their storage is reused from the start)."""
+        self.size[learners] = 0
+        self.position[learners] = 0
+
     def sample(self, generators, batch_size: int) -> Batch:
         """``batch_size`` transitions per learner, uniformly with replacement from its own buffer.
 

@@ -87,14 +87,20 @@ def cached_train(config: Config, seeds: Sequence[int], cache_dir: str | os.PathL
     return result
 
 
+#: The optional per-learner arrays of a TrainingResult (set by the bias-removal method).
+_OPTIONAL_ARRAYS = ("bias", "fixed_point_estimates", "self_check_passed", "first_attempt_capture",
+                    "first_attempt_policy_capture")
+
+
 def _save(result: TrainingResult, path: Path) -> None:
     arrays = {f"history/{k}": v for k, v in result.history.items()}
     arrays.update({f"final/{k}": np.asarray(v) for k, v in result.final.items()})
     arrays.update({f"param/{i}": p.detach().cpu().numpy() for i, p in enumerate(result.network.params)})
-    for name in ("bias", "fixed_point_estimates", "self_check_passed", "first_attempt_capture"):
+    for name in _OPTIONAL_ARRAYS:
         if getattr(result, name) is not None:
             arrays[name] = getattr(result, name)
     arrays["attempts"] = result.attempts
+    arrays["restarts"] = result.restarts
     meta = {"seeds": result.seeds, "trained_seeds": result.trained_seeds, "wall_time_s": result.wall_time_s,
             "region": result.task.region.to_dict()}
     arrays["meta"] = np.array(json.dumps(meta))
@@ -121,9 +127,8 @@ def _load(path: Path, config: Config, system: ControlledMap | None) -> TrainingR
         network.load_learner_params(params)
         history = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("history/")}
         final = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("final/")}
-        optional = {name: data[name] for name in ("bias", "fixed_point_estimates", "self_check_passed",
-                                                  "first_attempt_capture")
-                    if name in data.files}
+        optional = {name: data[name] for name in _OPTIONAL_ARRAYS if name in data.files}
         attempts = data["attempts"]
+        restarts = data["restarts"]
     return TrainingResult(config, meta["seeds"], task, network, history, final, meta["wall_time_s"],
-                          attempts=attempts, trained_seeds=meta["trained_seeds"], **optional)
+                          attempts=attempts, trained_seeds=meta["trained_seeds"], restarts=restarts, **optional)

@@ -338,12 +338,14 @@ def _learner_rows(result, controllers: list[str]) -> list[dict]:
             row["bias"] = np.asarray(result.bias[i]).tolist()
         if result.fixed_point_estimates is not None:
             row["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i]).tolist()
-        if getattr(result, "self_check_passed", None) is not None:
+        if result.self_check_passed is not None:
             row["self_check_passed"] = bool(result.self_check_passed[i])
-        if getattr(result, "attempts", None) is not None:
-            row["attempts"] = int(result.attempts[i])
-        if getattr(result, "trained_seeds", None) is not None:
-            row["trained_seed"] = int(result.trained_seeds[i])
+        if result.first_attempt_policy_capture is not None:
+            row["first_training_policy_capture"] = float(result.first_attempt_policy_capture[i])
+            row["first_training_controller_capture"] = float(result.first_attempt_capture[i])
+        row["attempts"] = int(result.attempts[i])
+        row["restarts"] = int(result.restarts[i])
+        row["trained_seed"] = int(result.trained_seeds[i])
         rows.append(row)
     return rows
 

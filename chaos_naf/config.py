@@ -12,14 +12,16 @@ __all__ = ["Config", "METHODS", "METHOD_SETTINGS"]
 #: Settings each method changes from the defaults (the paper's method changes nothing).
 METHOD_SETTINGS = {
     "paper": {},
-    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "retrain_attempts": 2},
+    "bias-removal": {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12),
+                     "retrain_attempts": 2},
 }
 
 #: Training methods selectable with ``train --method``: name → one-line description.
 METHODS = {
     "paper": "Algorithm 1 as published: NAF learning inside D, policy applied as learned.",
-    "bias-removal": "ours: paper's NAF (sigma=0.5, TD targets clipped to <= 0), then a model-free "
-                    "closed-loop fixed-point probe and removal of the policy's bias u = mu(s) - mu(s*).",
+    "bias-removal": "ours: paper's NAF (sigma=0.5, TD targets clipped to <= 0, restarts of learners that "
+                    "do not hold the state), then a model-free closed-loop fixed-point probe and removal of "
+                    "the policy's bias u = mu(s) - mu(s*).",
 }
 
 
@@ -102,6 +104,14 @@ class Config:
     td_target_clip: float | None = None
     """Not in the paper: clip TD targets to ``<= td_target_clip``. None (the paper) clips nothing;
     0 uses the fact that every reward of Eq. (6) is <= 0, so every true value is <= 0."""
+    restart_checks: tuple = ()
+    """Not in the paper: after each of these behaviours, a learner whose greedy policy keeps the
+    state in D from fewer than half of its ``eval_starts`` starts is restarted from a fresh seed
+    (``trainer.RESTART_SEED_STRIDE``); checks at or after the last behaviour are ignored, since a
+    restarted learner needs behaviours left. The check needs no truth, only the estimated D. Empty (the
+    paper) restarts nothing; ``bias-removal`` checks after behaviours 6 and 12: a learner stuck
+    with V ~ -q everywhere (leaving D looks as good as staying) rarely recovers, and a fresh
+    learner captures within 6-8 behaviours in about 5 of 6 cases (chapter 5)."""
 
     # ---- evaluation (not in the paper)
     eval_starts: int = 8
@@ -158,6 +168,9 @@ class Config:
             problems.append(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
         if not isinstance(self.retrain_attempts, (int, np.integer)) or self.retrain_attempts < 0:
             problems.append(f"retrain_attempts must be an integer >= 0; got {self.retrain_attempts!r}")
+        if not (isinstance(self.restart_checks, tuple) and all(
+                isinstance(b, (int, np.integer)) and not isinstance(b, bool) and 1 <= b for b in self.restart_checks)):
+            problems.append(f"restart_checks must be a tuple of behaviour numbers >= 1; got {self.restart_checks!r}")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 1:
             problems.append(f"learning_starts must be a positive integer; got {self.learning_starts!r}")
         if problems:
@@ -189,7 +202,7 @@ class Config:
         data = dict(data)
         if data.get("p") == "inf":
             data["p"] = np.inf
-        for name in ("hidden", "init_low", "init_high", "probe_offsets", "probe_spacings"):
+        for name in ("hidden", "init_low", "init_high", "probe_offsets", "probe_spacings", "restart_checks"):
             if name in data and data[name] is not None:
                 data[name] = tuple(data[name])
         known = {f.name for f in dataclasses.fields(cls)}

@@ -195,6 +195,7 @@ def retrain_failures(result, train_again, progress: bool = True) -> None:
     """Bias removal, then up to ``config.retrain_attempts`` rounds in which every learner that fails
     :func:`self_check` is trained again from a fresh seed (``train_again(seeds)`` returns a
     TrainingResult for those seeds) and replaces its failed network, in place."""
+    result.first_attempt_policy_capture = result.final["capture_fraction"].copy()
     remove_bias(result, progress)
     result.self_check_passed = self_check(result)
     result.first_attempt_capture = result.final["capture_fraction"].copy()
@@ -223,5 +224,6 @@ def _replace_learners(result, rows: np.ndarray, retry) -> None:
     result.bias[rows] = retry.bias
     result.fixed_point_estimates[rows] = retry.fixed_point_estimates
     result.self_check_passed[rows] = retry.self_check_passed
-    for row, seed in zip(rows, retry.seeds):
+    result.restarts[rows] = retry.restarts
+    for row, seed in zip(rows, retry.trained_seeds):
         result.trained_seeds[row] = seed

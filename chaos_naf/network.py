@@ -159,6 +159,15 @@ class NAFEnsemble:
         """Learner i's weights, each of shape (1, in, out), detached and on the CPU."""
         return [p.detach()[i:i + 1].cpu().clone() for p in self.params]
 
+    def reinitialise(self, rows: Sequence[int], generators: Sequence[np.random.Generator]) -> None:
+        """Draw fresh starting weights for the learners ``rows``, learner ``rows[j]`` from
+        ``generators[j]``, exactly as a new ensemble of those generators would start."""
+        fresh = NAFEnsemble(generators, self.state_dim, self.input_dim, self.hidden, self.mu_scale, self.device)
+        with torch.no_grad():
+            for own, new in zip(self.params, fresh.params):
+                own[list(rows)] = new.detach()
+        self.weights_changed()
+
     def load_learner_params(self, params: Sequence[torch.Tensor]) -> None:
         """Replace the weights of all learners by ``params`` (shapes must match exactly)."""
         if len(params) != len(self.params):

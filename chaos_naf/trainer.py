@@ -16,7 +16,17 @@ from .network import NAFEnsemble
 from .noise import ou_paths
 from .task import Task, make_task
 
-__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS"]
+__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS",
+           "RESTART_SEED_STRIDE", "RESTART_BELOW"]
+
+#: A learner restarted by ``config.restart_checks`` continues from seed ``seed + RESTART_SEED_STRIDE``
+#: (its current seed plus the stride, once per restart). The stride differs from the bias-removal
+#: method's retraining stride, so a restart and a retraining never repeat the same learner.
+RESTART_SEED_STRIDE = 100003
+
+#: ``config.restart_checks``: a learner whose greedy policy ends in D from fewer than this share of
+#: its evaluation starts is restarted (one that holds the state from half of its starts is learning).
+RESTART_BELOW = 0.5
 
 #: Per-behaviour records, each an array of shape (M, E).
 HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
@@ -66,6 +76,15 @@ class BatchedAdam:
             update = (m / correction1.view(shape)) / ((v / correction2.view(shape)).sqrt() + self.eps)
             p.sub_(torch.where(mask, self.lr * update, torch.zeros_like(update)))
 
+    @torch.no_grad()
+    def reset(self, rows: Sequence[int]) -> None:
+        """Forget the moments and step counts of the learners ``rows`` (a fresh optimiser for them)."""
+        rows = list(rows)
+        for m, v in zip(self.exp_avg, self.exp_avg_sq):
+            m[rows] = 0.0
+            v[rows] = 0.0
+        self.steps[rows] = 0.0
+
 
 def td_targets(reward: torch.Tensor, next_value: torch.Tensor, terminal: torch.Tensor, gamma: float,
                clip: float | None = None) -> torch.Tensor:
@@ -91,13 +110,20 @@ class TrainingResult:
     self_check_passed: np.ndarray = field(default=None)  #: (E,) bias-removal's truth-free self-check
     attempts: np.ndarray = field(default=None)       #: (E,) trainings per learner (1 + retrainings)
     trained_seeds: list = field(default=None)        #: the seed each learner's final network was trained from
-    first_attempt_capture: np.ndarray = field(default=None)  #: (E,) final capture fraction before any retraining
+    restarts: np.ndarray = field(default=None)       #: (E,) restarts within the last training (``restart_checks``)
+    #: (E,) bias-removal: capture fraction of the bias-removed controller before any retraining
+    first_attempt_capture: np.ndarray = field(default=None)
+    #: (E,) bias-removal: capture fraction of the learned policy mu(s) itself (no bias removed) after
+    #: the first training, from the ``final_eval_starts`` starts: what NAF learning alone achieved
+    first_attempt_policy_capture: np.ndarray = field(default=None)
 
     def __post_init__(self):
         if self.attempts is None:
             self.attempts = np.ones(len(self.seeds), dtype=np.int64)
         if self.trained_seeds is None:
             self.trained_seeds = list(self.seeds)
+        if self.restarts is None:
+            self.restarts = np.zeros(len(self.seeds), dtype=np.int64)
 
 
 class _Learners:
@@ -111,6 +137,19 @@ class _Learners:
         self.optimiser = BatchedAdam(self.network.params, config.learning_rate)
         self.buffers = ReplayBuffers(len(streams), config.buffer_size, n, m)  # line 1
         self.device = self.network.device
+
+    def restart(self, rows: np.ndarray, seeds: Sequence[int]) -> None:
+        """Replace learners ``rows`` by new learners of ``seeds``: fresh streams, weights, target,
+        optimiser state and an empty buffer, the state of a learner of that seed starting now."""
+        streams = [LearnerStreams(seed) for seed in seeds]
+        for row, stream in zip(rows, streams):
+            self.streams[row] = stream
+        self.network.reinitialise(rows, [s.init for s in streams])
+        with torch.no_grad():
+            for theta, theta_minus in zip(self.network.params, self.target):
+                theta_minus[list(rows)] = theta.detach()[list(rows)]
+        self.optimiser.reset(rows)
+        self.buffers.clear(rows)
 
     def _tensor(self, array: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(array, dtype=dtype, device=self.device)
@@ -248,6 +287,8 @@ def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Tas
     started = time.perf_counter()
     seeds = [s.seed for s in streams]
     learners = _Learners(config, task, streams)                             # lines 1–3
+    current_seeds = list(seeds)
+    restarts = np.zeros(len(seeds), dtype=np.int64)
     if initial_params is not None:
         learners.network.load_learner_params(initial_params)  # checks count and shapes
         learners.target = learners.network.clone_params()     # line 3 for the warm start
@@ -258,15 +299,26 @@ def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Tas
         history["training_reward"][episode] = np.where(stored > 0, reward_sum / np.maximum(stored, 1), np.nan)
         history["training_transitions"][episode] = stored
         history["td_loss"][episode] = loss
-        metrics = learners.greedy_metrics(config.eval_starts, [s.eval for s in streams])
+        metrics = learners.greedy_metrics(config.eval_starts, [s.eval for s in learners.streams])
         history["learning_curve"][episode] = metrics["mean_reward"]
         for key in ("capture_fraction", "final_distance_to_estimate", "final_distance_to_true_fixed_point",
                     "steady_abs_u", "max_value", "max_P"):
             if key in metrics:
                 history[key][episode] = metrics[key]
+        if episode + 1 in config.restart_checks and episode + 1 < config.behaviours:
+            # Ours, not the paper's: a truth-free check (does the greedy state stay in the
+            # estimated D?) that replaces learners stuck where leaving D looks as good as staying.
+            failed = np.flatnonzero(metrics["capture_fraction"] < RESTART_BELOW)
+            if failed.size:
+                for row in failed:
+                    current_seeds[row] += RESTART_SEED_STRIDE
+                learners.restart(failed, [current_seeds[row] for row in failed])
+                restarts[failed] += 1
         if progress:
             rewards = metrics["mean_reward"][np.isfinite(metrics["mean_reward"])]
             bar.set_postfix(capture=f"{np.mean(metrics['capture_fraction']):.2f}",
                             reward=f"{rewards.mean():.4f}" if rewards.size else "n/a")
-    final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
-    return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started)
+    final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in learners.streams],
+                                    with_paper_start=True)
+    return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started,
+                          trained_seeds=current_seeds, restarts=restarts)

@@ -24,10 +24,12 @@ def main(argv=None) -> int:
         parser.error(f"--learners must be >= 2 and --behaviours >= 1; got {args.learners}, {args.behaviours}")
     rows = run_ablations(args.only, range(args.learners), args.behaviours, args.cache)
     print(f"{args.learners} learners, {args.behaviours} behaviours; share of learners, mean [99% CI]")
-    print(f"{'variant':40s} {'capture':>22s} {'within 1e-3':>22s} {'from x0, 1e-3':>22s} {'minutes':>8s}")
+    columns = {"policy capture": "mu captures", "capture": "controller captures", "precise": "within 1e-3",
+               "precise from x0": "from x0, 1e-3"}
+    print(f"{'variant':40s} " + " ".join(f"{title:>20s}" for title in columns.values()) + f" {'minutes':>8s}")
     for name, row in rows.items():
-        cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in (row["capture"], row["precise"], row["precise from x0"])]
-        print(f"{name:40s} {cells[0]:>22s} {cells[1]:>22s} {cells[2]:>22s} {row['wall_time_s'] / 60:8.1f}")
+        cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in (row[key] for key in columns)]
+        print(f"{name:40s} " + " ".join(f"{cell:>20s}" for cell in cells) + f" {row['wall_time_s'] / 60:8.1f}")
     return 0
 
 

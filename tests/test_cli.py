@@ -176,7 +176,8 @@ def test_bias_removal_method_implies_its_settings(tmp_path):
     assert summary["config"]["behaviours"] == expected.behaviours == summary["episodes"]
     assert summary["config"]["retrain_attempts"] == 1
     row = summary["learners"][0]
-    assert {"bias", "fixed_point_estimate", "self_check_passed", "attempts", "trained_seed"} <= set(row)
+    assert {"bias", "fixed_point_estimate", "self_check_passed", "attempts", "trained_seed", "restarts",
+            "first_training_policy_capture", "first_training_controller_capture"} <= set(row)
     assert len(row["learning_curve"]) == expected.behaviours
     assert row["attempts"] in (1, 2)
 

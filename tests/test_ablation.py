@@ -1,0 +1,38 @@
+"""The ablation variants of the bias-removal method: each changes one thing at a time."""
+from __future__ import annotations
+
+import pytest
+
+from chaos_naf.ablation import ABLATIONS, ablation_config, ablation_row
+from chaos_naf.config import Config
+from chaos_naf.trainer import train
+
+
+def test_every_variant_is_a_valid_config_with_the_asked_behaviours():
+    for name in ABLATIONS:
+        assert ablation_config(name, 7).behaviours == 7
+
+
+def test_the_last_variant_is_the_full_method():
+    assert ablation_config(list(ABLATIONS)[-1], 20) == Config.for_method("bias-removal")
+    assert ablation_config("paper", 20) == Config.for_method("paper", behaviours=20)
+
+
+def test_each_step_of_the_ladder_adds_one_change():
+    without_restarts = ablation_config("sigma 0.5 + clip + bias removal", 20)
+    with_restarts = ablation_config("... + restarts on the capture check", 20)
+    assert without_restarts.replace(restart_checks=with_restarts.restart_checks) == with_restarts
+    assert with_restarts.replace(retrain_attempts=2) == ablation_config("... + retrain failed self-checks", 20)
+
+
+def test_unknown_variant_is_named_in_the_error():
+    with pytest.raises(ValueError, match="'sigma 9'"):
+        ablation_config("sigma 9", 20)
+
+
+def test_row_shares_lie_in_their_intervals(tiny_config, tiny_task):
+    row = ablation_row(train(tiny_config, [0, 1, 2], task=tiny_task, progress=False))
+    for key in ("policy capture", "capture", "precise", "precise from x0"):
+        mean, low, high = row[key]
+        assert 0.0 <= mean <= 1.0 and low <= mean <= high
+    assert row["wall_time_s"] > 0
