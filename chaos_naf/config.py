@@ -171,6 +171,17 @@ class Config:
         if not (isinstance(self.restart_checks, tuple) and all(
                 isinstance(b, (int, np.integer)) and not isinstance(b, bool) and 1 <= b for b in self.restart_checks)):
             problems.append(f"restart_checks must be a tuple of behaviour numbers >= 1; got {self.restart_checks!r}")
+        if not isinstance(self.start_burn_in, (int, np.integer)) or isinstance(self.start_burn_in, bool) \
+                or self.start_burn_in < 0:
+            problems.append(f"start_burn_in must be an integer >= 0; got {self.start_burn_in!r}")
+        low, high = np.asarray(self.init_low, dtype=float), np.asarray(self.init_high, dtype=float)
+        if low.shape != high.shape or low.ndim != 1 or not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))) \
+                or np.any(low > high):
+            problems.append(f"init_low and init_high must be finite corners of a box of the same length with "
+                            f"init_low <= init_high; got {self.init_low!r} and {self.init_high!r}")
+        if self.td_target_clip is not None and not (isinstance(self.td_target_clip, (int, float))
+                                                    and np.isfinite(self.td_target_clip)):
+            problems.append(f"td_target_clip must be None or a finite number; got {self.td_target_clip!r}")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 1:
             problems.append(f"learning_starts must be a positive integer; got {self.learning_starts!r}")
         if problems:

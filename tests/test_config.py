@@ -131,3 +131,16 @@ def test_fingerprint_distinguishes_configs():
 
 def test_methods_listed():
     assert "paper" in METHODS and all(isinstance(v, str) and v for v in METHODS.values())
+
+
+@pytest.mark.parametrize("changes, name", [
+    ({"start_burn_in": -1}, "start_burn_in"),
+    ({"init_low": (1.0, -3.0), "init_high": (0.0, 3.0)}, "init_low"),
+    ({"init_low": (-3.0,), "init_high": (3.0, 3.0)}, "init_low"),
+    ({"init_low": (float("nan"), -3.0)}, "init_low"),
+    ({"td_target_clip": float("nan")}, "td_target_clip"),
+    ({"td_target_clip": "0"}, "td_target_clip"),
+])
+def test_more_bad_values_are_named(changes, name):
+    with pytest.raises(ValueError, match=name):
+        Config(**changes)
