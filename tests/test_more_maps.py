@@ -128,17 +128,17 @@ def test_tiny_training_on_the_logistic_map():
     assert result.bias.shape == (2, 1) and result.self_check_passed.shape == (2,)
 
 
-@pytest.mark.xfail(raises=FloatingPointError, strict=True,
-                   reason="the trainer's final evaluation runs every 2-D map from the paper's Fig. 7 "
-                          "start (0.2, 1.8), which lies outside the Hénon attractor's basin")
 def test_tiny_training_on_the_henon_map():
     config = tiny_config(HENON_SETTINGS)
     result = train(config, [0, 1], task=make_task(config, system=Henon()), progress=False)
     assert np.all(np.isfinite(result.history["learning_curve"]))
+    # The paper's Fig. 7 start is the Gumowski-Mira map's: the trainer does not run it here.
+    assert "paper_start_final_state" not in result.final
 
 
 def test_paper_start_diverges_under_henon():
-    """Why the Hénon training fails: from (0.2, 1.8) the uncontrolled Hénon orbit escapes to infinity."""
+    """Why the trainer runs the paper's start only on its own map: from (0.2, 1.8) the
+    uncontrolled Hénon orbit escapes to infinity."""
     x = np.array([[0.2, 1.8]])
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(20):
