@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench.py            # paper settings (a few minutes on 2 cores)
     .venv/bin/python benchmarks/bench.py --quick    # a smaller version (well under a minute)
     .venv/bin/python benchmarks/bench.py --json     # also print the figures as one JSON object
+    .venv/bin/python benchmarks/bench.py --book-runs   # also time the book's two 100-learner runs (~15 min)
 
 Figures:
 
@@ -12,7 +13,10 @@ Figures:
 3. training seconds per episode for E = 1 and E = 100 learners stepped together, with K = 10800
    (goal: ratio <= 5, and 100 learners x 60 episodes extrapolated under 10 minutes). An episode is
    one behaviour of Algorithm 1 plus the greedy evaluation that follows it (``Config.eval_starts``
-   starts per learner); both are timed separately by wrapping the trainer's methods.
+   starts per learner); both are timed separately by wrapping the trainer's methods;
+4. with ``--book-runs``: the wall time of the book's two 100-learner runs end to end, trained
+   afresh (never read from the cache): the paper's method with 40 behaviours and ``bias-removal``
+   with its restarts, probes, self-checks and retraining.
 """
 from __future__ import annotations
 
@@ -108,12 +112,30 @@ def bench_training(config, task, learners: int) -> dict:
             "final_eval_s": evaluations[-1]}
 
 
+def bench_book_runs() -> dict:
+    from chaos_naf.experiments import BOOK_SEEDS, improved_config, paper_config
+    from chaos_naf.trainer import train
+
+    figures = {}
+    for name, config in (("paper", paper_config()), ("bias-removal", improved_config())):
+        started = time.perf_counter()
+        result = train(config, BOOK_SEEDS, progress=True)
+        figures[name] = {"learners": len(BOOK_SEEDS), "behaviours": config.behaviours,
+                         "wall_s": time.perf_counter() - started,
+                         "retrained_learners": int((np.asarray(result.attempts) > 1).sum())}
+    return figures
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="smaller sizes (for a smoke test)")
     parser.add_argument("--json", action="store_true", help="also print all figures as one JSON object")
     parser.add_argument("--learners", type=int, default=None, help="the large E (default 100, quick: 20)")
+    parser.add_argument("--book-runs", action="store_true",
+                        help="also time the book's two 100-learner runs end to end (about 15 minutes)")
     args = parser.parse_args(argv)
+    if args.learners is not None and args.learners < 2:
+        parser.error(f"--learners must be at least 2; got {args.learners}")
 
     import torch
 
@@ -160,6 +182,12 @@ def main(argv=None) -> int:
     print(f"   {large} learners x 60 episodes of K = 10800, extrapolated: {extrapolated / 60:.1f} min "
           f"(goal < 10 min for 100 learners; final evaluation not included)")
     figures["training"] = {"runs": runs, "ratio": ratio, "extrapolated_60_episodes_s": extrapolated}
+    if args.book_runs:
+        figures["book_runs"] = book = bench_book_runs()
+        print("\n4. the book's 100-learner runs, trained afresh")
+        for name, run in book.items():
+            print(f"   {name:13s} {run['behaviours']} behaviours: {run['wall_s'] / 60:.1f} min"
+                  f" ({run['retrained_learners']} learners retrained)")
     if args.json:
         print(json.dumps(figures))
     return 0
