@@ -12,7 +12,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
-from .systems import ControlledMap
+from .systems import ControlledMap, _as_batch
 
 __all__ = ["RosslerReturnMap"]
 
@@ -55,7 +55,10 @@ class RosslerReturnMap(ControlledMap):
     orbit from ``(x_k, 0, z_k)`` crosses ``Σ`` downwards, integrated with ``solve_ivp`` (``method``,
     ``rtol``, ``atol``) and its event detection, with the input held at ``u_k`` for the whole
     return. The input perturbs the parameter ``c`` by ``g u`` (``g = input_gain``), as OGY perturb
-    an accessible system parameter: the NAF's ``|μ| ≤ 2`` keeps ``c`` within ``5.7 ± 0.2``.
+    an accessible system parameter: the NAF's ``|μ| ≤ 2`` keeps ``c`` within ``5.7 ± 0.4``. With
+    ``g = 0.2`` one return under ``|u| ≤ 2`` moves the crossing by up to 1.4 in x; the period-1
+    orbit stretches a deviation ``d`` to about ``2.4 d``, so the input can cancel ``|d| ≤ 0.58``
+    in one return and shrink ``|d| < 1.0`` (``g = 0.1`` halves that reach).
 
     A state off ``Σ`` (``x ≥ 0``) is read as the point ``(x, 0, z)`` of the plane ``y = 0`` and
     integrated to its first downward crossing all the same. Batches of N states are integrated as
@@ -72,7 +75,7 @@ class RosslerReturnMap(ControlledMap):
     #: so an orbit is far from ``Σ`` by then; a return on the attractor takes 4.7–6.4 time units.
     DEPARTURE_TIME = 1.0
 
-    def __init__(self, a: float = 0.2, b: float = 0.2, c: float = 5.7, input_gain: float = 0.1, *,
+    def __init__(self, a: float = 0.2, b: float = 0.2, c: float = 5.7, input_gain: float = 0.2, *,
                  method: str = "DOP853", rtol: float = 1e-8, atol: float = 1e-11,
                  integration_chunk: float = 6.5, max_return_time: float = 100.0):
         self.a, self.b = _finite("a", a), _finite("b", b)
@@ -88,22 +91,17 @@ class RosslerReturnMap(ControlledMap):
         self._fixed_point = None
 
     # ------------------------------------------------------------------------------- the flow
-    def vector_field(self, t, xyz, c=None):
-        """The Rössler equations at the points ``xyz`` of shape (3,) or (3, T), parameter ``c``."""
+    def vector_field(self, t, xyz, c=None) -> np.ndarray:
+        """The Rössler equations at the points ``xyz`` of shape (3,) or (3, P), with the parameter
+        ``c`` (a number, or one per point; default: the uncontrolled ``c``)."""
         x, y, z = xyz
         c = self.c if c is None else c
         return np.array([-y - z, x + self.a * y, self.b + z * (x - c)])
 
     def _stacked_field(self, c: np.ndarray):
-        a, b = self.a, self.b
-
+        """The right-hand side of P copies stacked as ``[x_1, y_1, z_1, x_2, ...]``, copy i with ``c[i]``."""
         def field(t, stacked):
-            x, y, z = stacked[0::3], stacked[1::3], stacked[2::3]
-            out = np.empty_like(stacked)
-            out[0::3] = -y - z
-            out[1::3] = x + a * y
-            out[2::3] = b + z * (x - c)
-            return out
+            return self.vector_field(t, stacked.reshape(-1, 3).T, c).T.ravel()
         return field
 
     def _returns(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -150,10 +148,8 @@ class RosslerReturnMap(ControlledMap):
 
     def return_times(self, x, u=None) -> np.ndarray:
         """Time of flight from each state of ``x`` (N, 2) to its next crossing of the section."""
-        states = np.atleast_2d(np.asarray(x, dtype=float))
+        states = _as_batch("x", x, self.state_dim)
         inputs = np.zeros((len(states), 1)) if u is None else np.asarray(u, dtype=float).reshape(len(states), 1)
-        if states.ndim != 2 or states.shape[1] != 2:
-            raise ValueError(f"x must have shape (N, 2); got shape {np.shape(x)}")
         return self._returns(states, inputs)[1]
 
     def return_trajectory(self, x, u: float = 0.0, points: int = 400) -> tuple[np.ndarray, np.ndarray]:

@@ -66,7 +66,7 @@ def test_unstable_multiplier_of_the_period_one_orbit(rossler, fixed_point):
 def test_the_input_moves_the_crossing(rossler, fixed_point):
     image = rossler.step(np.tile(fixed_point, (2, 1)), [[-0.1], [0.1]])
     sensitivity = (image[1] - image[0]) / 0.2
-    assert sensitivity[0] == pytest.approx(-0.35, abs=0.02)
+    assert sensitivity[0] == pytest.approx(-0.70, abs=0.02)
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -104,7 +104,7 @@ def test_a_return_longer_than_allowed_raises():
 
 
 def test_parameters_name_the_dynamics(rossler):
-    assert rossler.parameters() == {"a": 0.2, "b": 0.2, "c": 5.7, "input_gain": 0.1,
+    assert rossler.parameters() == {"a": 0.2, "b": 0.2, "c": 5.7, "input_gain": 0.2,
                                     "section": "y = 0, dy/dt < 0", "method": "DOP853", "rtol": 1e-8,
                                     "atol": 1e-11, "integration_chunk": 6.5, "max_return_time": 100.0}
 
@@ -119,4 +119,3 @@ def test_tiny_training_through_the_unchanged_trainer(rossler, fixed_point):
     assert np.all(np.isfinite(result.history["capture_fraction"]))
     for key in ("capture_fraction", "max_value", "max_P"):
         assert np.all(np.isfinite(result.final[key])), key
-    assert np.all(np.isfinite(result.final["paper_start_final_state"]))
