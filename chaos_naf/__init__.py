@@ -21,6 +21,7 @@ _EXPORTS = {
     "GumowskiMira": "systems",
     "Henon": "systems",
     "Logistic": "systems",
+    "Rescaled": "systems",
     "ControlledMap": "systems",
     "BoxRegion": "region",
     "estimate_fixed_points": "region",

@@ -10,7 +10,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-__all__ = ["ControlledMap", "GumowskiMira", "Henon", "Logistic"]
+__all__ = ["ControlledMap", "GumowskiMira", "Henon", "Logistic", "Rescaled"]
 
 
 def _as_batch(name: str, value, width: int) -> np.ndarray:
@@ -246,3 +246,46 @@ class Logistic(ControlledMap):
 
     def parameters(self) -> dict:
         return {"r": self.r, "input_gain": self.input_gain}
+
+
+class Rescaled(ControlledMap):
+    """Ours: a plant whose state is measured in other units, ``z = (x - center) / scale``:
+
+    ``z_{k+1} = (F(center + scale z_k, u_k) - center) / scale``
+
+    The dynamics, the input and the basin are the plant's; only the numbers a learner sees change.
+    With ``center`` the estimate ``x_hat_f`` of Sec. II and ``scale`` the half-width of D, the box D
+    becomes the paper's ``||z||_inf <= 1`` (Fig. 1), whatever the plant's own scale: the NAF's
+    inputs are raw states, and its default initialisation resolves features of order 1, not 0.05.
+    Choosing the units needs no model, only the estimate from uncontrolled data.
+    """
+
+    def __init__(self, plant: ControlledMap, center, scale: float):
+        center = np.asarray(center, dtype=float).reshape(-1)
+        if center.shape != (plant.state_dim,) or not np.all(np.isfinite(center)):
+            raise ValueError(f"center must be {plant.state_dim} finite number(s); got {center.tolist()}")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be a positive finite number; got {scale!r}")
+        self.plant, self.center, self.scale = plant, center, float(scale)
+        self.state_dim, self.input_dim = plant.state_dim, plant.input_dim
+        self.name = f"{plant.name}-rescaled"
+
+    def to_plant(self, z) -> np.ndarray:
+        """States ``x = center + scale z`` in the plant's own units."""
+        return self.center + self.scale * np.asarray(z, dtype=float)
+
+    def from_plant(self, x) -> np.ndarray:
+        """States ``z = (x - center) / scale`` in the rescaled units."""
+        return (np.asarray(x, dtype=float) - self.center) / self.scale
+
+    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.from_plant(self.plant.step(self.to_plant(x), u))
+
+    def true_fixed_points(self) -> np.ndarray:
+        """Ground truth for checking only: the plant's fixed points in the rescaled units."""
+        return self.from_plant(self.plant.true_fixed_points())
+
+    def parameters(self) -> dict:
+        return {"plant": f"{type(self.plant).__module__}.{type(self.plant).__qualname__}",
+                **{f"plant_{key}": value for key, value in self.plant.parameters().items()},
+                "center": self.center.tolist(), "scale": self.scale}
