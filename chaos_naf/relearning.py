@@ -71,8 +71,8 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
     """Stages 0..``behaviours`` of fine-tuning learners ``rows`` of ``result`` on ``system``.
 
     Every stage uses the config of ``result`` with the new plant's b and eta (so its region is
-    re-estimated from the new plant) and no retraining from fresh seeds; the learners' seeds are
-    ``seed + seed_offset``, fresh streams for starts, exploration and replay. Stage 0 is the
+    re-estimated from the new plant) and neither retraining nor restarts from fresh seeds; the
+    learners' seeds are ``seed + seed_offset``, fresh streams for starts, exploration and replay. Stage 0 is the
     trained network on the re-estimated D (for ``bias-removal``: with its probe and bias removal
     re-run on the new plant); stage m fine-tunes for m behaviours (for ``bias-removal``: then
     probes and removes the bias again). ``cache_dir=None`` computes without caching.
@@ -88,7 +88,8 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
                          f"got {type(system).__name__}")
     if system.input_gain != result.task.system.input_gain:
         raise ValueError("the new plant must keep the input gain (the config has no field for it)")
-    config = result.config.replace(b=system.b, eta=system.eta, retrain_attempts=0)
+    # A learner that keeps learning is never replaced by a fresh one (no retraining, no restarts).
+    config = result.config.replace(b=system.b, eta=system.eta, retrain_attempts=0, restart_checks=())
     seeds = [int(result.trained_seeds[i]) + int(seed_offset) for i in rows]
     initial = [p.detach()[rows].clone() for p in result.network.params]
     key_text = json.dumps({"training": cache_key(config.replace(behaviours=int(behaviours)), seeds),
