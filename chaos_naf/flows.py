@@ -94,14 +94,22 @@ class RosslerReturnMap(ControlledMap):
     def vector_field(self, t, xyz, c=None) -> np.ndarray:
         """The Rössler equations at the points ``xyz`` of shape (3,) or (3, P), with the parameter
         ``c`` (a number, or one per point; default: the uncontrolled ``c``)."""
-        x, y, z = xyz
-        c = self.c if c is None else c
-        return np.array([-y - z, x + self.a * y, self.b + z * (x - c)])
+        points = np.asarray(xyz, dtype=float)
+        c = np.asarray(self.c if c is None else c, dtype=float)
+        return self._stacked_field(c)(t, points.T.ravel()).reshape(-1, 3).T.reshape(points.shape)
 
     def _stacked_field(self, c: np.ndarray):
-        """The right-hand side of P copies stacked as ``[x_1, y_1, z_1, x_2, ...]``, copy i with ``c[i]``."""
+        """The right-hand side of P copies stacked as ``[x_1, y_1, z_1, x_2, ...]``, copy i with
+        ``c[i]``: strided views and one output array, since solve_ivp calls it ~800 times a return."""
+        a, b = self.a, self.b
+
         def field(t, stacked):
-            return self.vector_field(t, stacked.reshape(-1, 3).T, c).T.ravel()
+            x, y, z = stacked[0::3], stacked[1::3], stacked[2::3]
+            out = np.empty_like(stacked)
+            out[0::3] = -y - z
+            out[1::3] = x + a * y
+            out[2::3] = b + z * (x - c)
+            return out
         return field
 
     def _returns(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
