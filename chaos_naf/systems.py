@@ -164,19 +164,20 @@ class Henon(ControlledMap):
     ``y* = b x*``; the one in the attractor, (0.6314, 0.1894), is a hyperbolic saddle with the
     Jacobian's eigenvalues 0.156 and -1.924, the textbook example of the OGY method.
 
-    The input gain ``g = 0.05`` is ours. The NAF's input is bounded by ``|mu| <= 2``
-    (``Config.mu_scale``), so the policy's largest kick is ``2 g = 0.1`` in ``x``: enough to cancel the
-    unstable deviation ``1.92 |x - x*|`` within about 0.05 of the fixed point, which the chaotic
-    orbit passes often. Beyond the attractor's basin the map diverges to infinity; kicks of up to
-    0.2 (the policy's bound plus exploration noise) applied at every step inside a box of
-    half-width 0.3 around the fixed point keep the orbit in the basin, larger gains or boxes do not.
+    The input gain ``g = 0.04`` is ours. The NAF's input is bounded by ``|mu| <= 2``
+    (``Config.mu_scale``), so the policy's largest kick is ``2 g = 0.08`` in ``x``: enough to cancel
+    the unstable deviation ``1.92 |x - x*|`` within 0.04 of the fixed point, which the chaotic orbit
+    passes often. Beyond the attractor's basin the map diverges to infinity. Kicks ``g |u|`` of up to
+    0.3 (``|u| <= 7.5``: the policy's bound plus the largest exploration noise of ``sigma = 0.5``)
+    at every step inside a box of half-width 0.2 around the fixed point keep the orbit in the basin;
+    random kicks of 0.25 inside a box of half-width 0.3 throw a tenth of the orbits out.
     """
 
     state_dim = 2
     input_dim = 1
     name = "henon"
 
-    def __init__(self, a: float = 1.4, b: float = 0.3, input_gain: float = 0.05):
+    def __init__(self, a: float = 1.4, b: float = 0.3, input_gain: float = 0.04):
         _check_finite(a=a, b=b, input_gain=input_gain)
         if a <= 0:
             raise ValueError(f"a must be positive (the quadratic term, which gives real fixed points); got {a!r}")

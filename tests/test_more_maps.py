@@ -6,14 +6,15 @@ import pytest
 
 from chaos_naf.config import Config
 from chaos_naf.region import estimate_fixed_points
-from chaos_naf.systems import Henon, Logistic
+from chaos_naf.cache import cache_key
+from chaos_naf.systems import Henon, Logistic, Rescaled
 from chaos_naf.task import make_task
 from chaos_naf.trainer import train
 
 from conftest import TINY
 
 #: Starts inside each map's basin, and the region D of the book's chapter 8.
-HENON_SETTINGS = dict(init_low=(-0.3, -0.1), init_high=(0.3, 0.1), region_half_width=0.3)
+HENON_SETTINGS = dict(init_low=(-0.3, -0.1), init_high=(0.3, 0.1), region_half_width=0.2)
 LOGISTIC_SETTINGS = dict(init_low=(0.1,), init_high=(0.9,), region_half_width=0.05)
 
 
@@ -24,10 +25,10 @@ def finite_difference_jacobian(system, x, h=1e-6):
 
 
 def test_henon_step_by_hand():
-    # x' = 1 - 1.4 * 0.25 + 0.1 + 0.05 * 2 = 0.85, y' = 0.3 * 0.5 = 0.15
-    np.testing.assert_allclose(Henon().step([[0.5, 0.1]], [[2.0]]), [[0.85, 0.15]], atol=1e-15)
+    # x' = 1 - 1.4 * 0.25 + 0.1 + 0.04 * 2 = 0.83, y' = 0.3 * 0.5 = 0.15
+    np.testing.assert_allclose(Henon().step([[0.5, 0.1]], [[2.0]]), [[0.83, 0.15]], atol=1e-15)
     assert (Henon().state_dim, Henon().input_dim) == (2, 1)
-    assert Henon().parameters() == {"a": 1.4, "b": 0.3, "input_gain": 0.05}
+    assert Henon().parameters() == {"a": 1.4, "b": 0.3, "input_gain": 0.04}
 
 
 def test_logistic_step_by_hand():
@@ -84,11 +85,12 @@ def test_bad_parameters_raise(make, name, value, message):
 @pytest.mark.parametrize("system, settings", [(Henon(), HENON_SETTINGS), (Logistic(), LOGISTIC_SETTINGS)],
                          ids=["henon", "logistic"])
 def test_gain_keeps_kicked_orbits_in_the_basin(system, settings):
-    """The input gain's promise (see the class docstrings): kicks of |u| = 4 (Hénon) or 8 (logistic)
-    of random sign at every step inside D never throw the orbit out of the basin."""
+    """The input gain's promise (see the class docstrings): kicks of |u| = 7.5 (Hénon) or 8
+    (logistic), the policy's bound plus the largest exploration noise, of random sign at every step
+    inside D never throw the orbit out of the basin."""
     rng = np.random.default_rng(0)
     estimate = system.true_fixed_points()[0 if system.name == "henon" else 1]
-    bound = 4.0 if system.name == "henon" else 8.0
+    bound = 7.5 if system.name == "henon" else 8.0
     x = rng.uniform(settings["init_low"], settings["init_high"], size=(2000, system.state_dim))
     for _ in range(2000):
         inside = np.abs(x - estimate).max(axis=1) <= settings["region_half_width"]
@@ -144,3 +146,33 @@ def test_paper_start_diverges_under_henon():
         for _ in range(20):
             x = Henon().step(x)
     assert not np.all(np.isfinite(x))
+
+
+def test_rescaled_plant_is_the_same_plant_in_other_units():
+    plant = Henon()
+    scaled = Rescaled(plant, center=[0.6, 0.2], scale=0.3)
+    rng = np.random.default_rng(4)
+    z, u = rng.uniform(-1, 1, (50, 2)), rng.uniform(-2, 2, (50, 1))
+    np.testing.assert_allclose(scaled.to_plant(scaled.step(z, u)), plant.step(scaled.to_plant(z), u), atol=1e-14)
+    np.testing.assert_allclose(scaled.from_plant(scaled.to_plant(z)), z, atol=1e-14)
+    np.testing.assert_allclose(scaled.step(scaled.true_fixed_points()), scaled.true_fixed_points(), atol=1e-13)
+    assert (scaled.state_dim, scaled.input_dim, scaled.name) == (2, 1, "henon-rescaled")
+
+
+def test_rescaled_parameters_name_the_plant_and_the_units():
+    """They are part of the training cache's key: other units or another plant, another key."""
+    parameters = Rescaled(Logistic(r=3.7), center=[0.7], scale=0.05).parameters()
+    assert parameters == {"plant": "chaos_naf.systems.Logistic", "plant_r": 3.7, "plant_input_gain": 0.02,
+                          "center": [0.7], "scale": 0.05}
+    config = tiny_config(LOGISTIC_SETTINGS)
+    keys = {cache_key(config, [0], Rescaled(Logistic(), [0.7], scale)) for scale in (0.05, 0.1)}
+    assert len(keys) == 2
+
+
+@pytest.mark.parametrize("center, scale, message", [([0.7, 0.1], 0.05, "center must be 1 finite number"),
+                                                    ([np.nan], 0.05, "center must be 1 finite number"),
+                                                    ([0.7], 0.0, "scale must be a positive finite number"),
+                                                    ([0.7], np.inf, "scale must be a positive finite number")])
+def test_rescaled_bad_units_raise(center, scale, message):
+    with pytest.raises(ValueError, match=message):
+        Rescaled(Logistic(), center, scale)
