@@ -188,8 +188,8 @@ class RosslerReturnMap(ControlledMap):
             if change.size != 1:
                 raise RuntimeError(f"expected one period-1 crossing in x ∈ [-10, -3]; found {change.size}")
             guess = grid[change[0]]
-            point, info, found, message = fsolve(lambda s: self.step(s[None, :])[0] - s, guess,
-                                                 xtol=1e-12, full_output=True)
+            point, _, found, message = fsolve(lambda s: self.step(s[None, :])[0] - s, guess,
+                                              xtol=1e-12, full_output=True)
             if found != 1:
                 raise RuntimeError(f"the fixed-point search did not converge: {message}")
             self._fixed_point = point[None, :]

@@ -40,6 +40,15 @@ def test_batched_step_equals_one_by_one(rossler, fixed_point):
     assert np.all(batched[:, 0] < 0)
 
 
+def test_vector_field_by_hand(rossler):
+    # (x, y, z) = (1, 2, 3): (-y - z, x + a y, b + z (x - c)) = (-5, 1.4, 0.2 + 3 (1 - 5.7)) = (-5, 1.4, -13.9)
+    np.testing.assert_allclose(rossler.vector_field(0.0, [1.0, 2.0, 3.0]), [-5.0, 1.4, -13.9], atol=1e-14)
+    # Two points, one c each: the second, (2, 3, 4) with c = 6, gives (-7, 2.6, 0.2 + 4 (2 - 6)) = (-7, 2.6, -15.8).
+    points = np.array([[1.0, 2.0], [2.0, 3.0], [3.0, 4.0]])
+    np.testing.assert_allclose(rossler.vector_field(0.0, points, c=np.array([5.7, 6.0])),
+                               [[-5.0, -7.0], [1.4, 2.6], [-13.9, -15.8]], atol=1e-14)
+
+
 def test_crossing_on_the_section_downwards(rossler):
     start = np.array([-5.0, 0.02])
     times, orbit = rossler.return_trajectory(start, u=0.5, points=2000)
