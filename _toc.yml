@@ -1,5 +1,6 @@
 # Table of contents: the intro page, then the chapters in reading order. Chapters are numbered,
 # so the book's own figures read "Fig. 2.1" and never clash with the paper's "Fig. 5".
+# Chapters 1-6 reproduce the paper; chapters 7-10 are ours (baselines, more systems, robustness).
 format: jb-book
 root: book/intro
 options:
@@ -12,3 +13,6 @@ chapters:
   - file: book/05_learned_controller
   - file: book/06_reproduction_report
   - file: book/07_beyond_the_paper
+  - file: book/08_more_maps
+  - file: book/09_poincare_flow
+  - file: book/10_robustness
