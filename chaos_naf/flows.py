@@ -76,7 +76,7 @@ class RosslerReturnMap(ControlledMap):
     DEPARTURE_TIME = 1.0
 
     def __init__(self, a: float = 0.2, b: float = 0.2, c: float = 5.7, input_gain: float = 0.2, *,
-                 method: str = "DOP853", rtol: float = 1e-8, atol: float = 1e-11,
+                 method: str = "DOP853", rtol: float = 1e-7, atol: float = 1e-10,
                  integration_chunk: float = 6.5, max_return_time: float = 100.0):
         self.a, self.b = _finite("a", a), _finite("b", b)
         self.c, self.input_gain = _finite("c", c), _finite("input_gain", input_gain)

@@ -35,8 +35,9 @@ def test_batched_step_equals_one_by_one(rossler, fixed_point):
     inputs = rng.uniform(-2.0, 2.0, (6, 1))
     batched = rossler.step(states, inputs)
     one_by_one = np.concatenate([rossler.step(states[i], inputs[i]) for i in range(6)])
-    # Shared step sizes make a state's image depend on its batch, at the tolerances' level only.
-    np.testing.assert_allclose(batched, one_by_one, rtol=0, atol=1e-6)
+    # Shared step sizes make a state's image depend on its batch, at the tolerances' level only
+    # (measured: a few rtol, the local errors stretched by the return).
+    np.testing.assert_allclose(batched, one_by_one, rtol=30 * rossler.rtol, atol=30 * rossler.atol)
     assert np.all(batched[:, 0] < 0)
 
 
@@ -114,8 +115,8 @@ def test_a_return_longer_than_allowed_raises():
 
 def test_parameters_name_the_dynamics(rossler):
     assert rossler.parameters() == {"a": 0.2, "b": 0.2, "c": 5.7, "input_gain": 0.2,
-                                    "section": "y = 0, dy/dt < 0", "method": "DOP853", "rtol": 1e-8,
-                                    "atol": 1e-11, "integration_chunk": 6.5, "max_return_time": 100.0}
+                                    "section": "y = 0, dy/dt < 0", "method": "DOP853", "rtol": 1e-7,
+                                    "atol": 1e-10, "integration_chunk": 6.5, "max_return_time": 100.0}
 
 
 def test_tiny_training_through_the_unchanged_trainer(rossler, fixed_point):
