@@ -22,6 +22,7 @@ _EXPORTS = {
     "Henon": "systems",
     "Logistic": "systems",
     "Rescaled": "systems",
+    "RosslerReturnMap": "flows",
     "ControlledMap": "systems",
     "BoxRegion": "region",
     "estimate_fixed_points": "region",
