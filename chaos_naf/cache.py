@@ -30,8 +30,9 @@ from .trainer import TrainingResult, train
 __all__ = ["TRAINING_MODULES", "cache_key", "cached_train"]
 
 #: The package modules whose code a training run executes (``tests/test_cache.py`` checks that
-#: importing the training path loads no other module of the package).
-TRAINING_MODULES = ("__init__", "buffer", "cache", "config", "evaluate", "experiments", "improvement",
+#: importing the training path loads no other module of the package). The package's ``__init__``
+#: only lists exports and registers the environment; its version is part of the key on its own.
+TRAINING_MODULES = ("buffer", "cache", "config", "evaluate", "experiments", "improvement",
                     "network", "noise", "region", "reward", "systems", "task", "trainer")
 
 
