@@ -27,7 +27,7 @@ from .systems import ControlledMap
 from .task import make_task
 from .trainer import TrainingResult, train
 
-__all__ = ["TRAINING_MODULES", "cache_key", "cached_train"]
+__all__ = ["TRAINING_MODULES", "cache_key", "cached_train", "write_npz_atomically"]
 
 #: The package modules whose code a training run executes (``tests/test_cache.py`` checks that
 #: importing the training path loads no other module of the package). The package's ``__init__``
@@ -105,6 +105,12 @@ def _save(result: TrainingResult, path: Path) -> None:
     meta = {"seeds": result.seeds, "trained_seeds": result.trained_seeds, "wall_time_s": result.wall_time_s,
             "region": result.task.region.to_dict()}
     arrays["meta"] = np.array(json.dumps(meta))
+    write_npz_atomically(arrays, path)
+
+
+def write_npz_atomically(arrays: dict, path: Path) -> None:
+    """``np.savez`` to ``path`` through a temporary file in the same folder, renamed at the end:
+    a reader never sees a half-written file, and an interrupted write leaves nothing behind."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     try:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -26,7 +25,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
-from .cache import cache_key
+from .cache import cache_key, write_npz_atomically
 from .controller import Controller
 from .improvement import remove_bias
 from .network import NAFEnsemble
@@ -115,7 +114,7 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
     finally:
         torch.set_num_threads(threads)
     if path is not None:
-        _save(arrays, path)
+        write_npz_atomically(arrays, path)
     return _stages(arrays, config.mu_scale)
 
 
@@ -153,18 +152,6 @@ def _stages(arrays, mu_scale: float) -> list[RelearningStage]:
                                       meta["wall_time_s"]))
         m += 1
     return stages
-
-
-def _save(arrays: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            np.savez(file, **arrays)
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
 
 
 def _load(path: Path, mu_scale: float) -> list[RelearningStage]:
