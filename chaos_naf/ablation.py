@@ -7,7 +7,7 @@ import numpy as np
 
 from .cache import cached_train
 from .config import Config
-from .plotting import mean_confidence_interval
+from .plotting import share_confidence_interval
 
 __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations"]
 
@@ -37,7 +37,7 @@ def ablation_row(result) -> dict:
     """Per-variant figures: share of learners whose learned policy mu(s) captures the state (>= 90 %
     of random starts) after its first training, share whose final controller captures, that end
     within 1e-3 of a true fixed point with steady |u| < 1e-3 (from >= 90 % of starts, and from
-    x0 = [0.2, 1.8]), each as mean with a 99 % interval over learners, and the wall time."""
+    x0 = [0.2, 1.8]), each as a share with its 99 % Wilson interval, and the wall time."""
     final = result.final
     capture = final["capture_fraction"] >= 0.9
     policy_capture = final["capture_fraction"] if result.first_attempt_policy_capture is None \
@@ -52,8 +52,7 @@ def ablation_row(result) -> dict:
     row = {}
     for name, flags in (("policy capture", policy_captures), ("capture", capture), ("precise", precise),
                         ("precise from x0", from_paper_start)):
-        mean, low, high = mean_confidence_interval(flags.astype(float))
-        row[name] = (float(mean), float(low), float(high))
+        row[name] = share_confidence_interval(flags)
     row["wall_time_s"] = result.wall_time_s
     return row
 

@@ -41,6 +41,28 @@ def legend(ax, marker_size: float = 20.0, **options):
     return result
 
 
+def share_confidence_interval(flags, confidence: float = 0.99) -> tuple[float, float, float]:
+    """Share of True in ``flags`` with its Wilson score interval (two-sided, ``confidence``).
+
+    Returns ``(share, low, high)``. Unlike a t-interval on 0/1 values, the interval stays inside
+    [0, 1] and does not collapse to a point when every flag is equal (20 of 20 successes give
+    [0.77, 1] at 99 %, not [1, 1]).
+    """
+    from scipy import stats
+
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1); got {confidence!r}")
+    flags = np.asarray(flags, dtype=bool).ravel()
+    n = flags.size
+    if n == 0:
+        raise ValueError("a share needs at least one flag")
+    share = flags.mean()
+    z = stats.norm.ppf(0.5 + confidence / 2.0)
+    center = (share + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(share * (1 - share) / n + z * z / (4 * n * n))
+    return float(share), float(max(center - half, 0.0)), float(min(center + half, 1.0))
+
+
 def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
     """Mean and two-sided Student-t confidence interval of ``values`` along ``axis``, ignoring NaN.
 

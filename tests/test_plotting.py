@@ -113,3 +113,14 @@ def test_plot_control_map_accepts_functions_and_networks():
     np.testing.assert_allclose(fig.axes[0].images[0].get_array(), expected, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="returned shape"):
         plotting.plot_control_map(lambda s: np.zeros(3), REGION, points=5)
+
+
+def test_share_interval_is_wilson_and_stays_in_the_unit_interval():
+    share, low, high = plotting.share_confidence_interval([True] * 20, 0.99)
+    assert share == 1.0 and high == 1.0 and 0.7 < low < 0.8     # Wilson: 20/20 -> [0.751, 1]
+    share, low, high = plotting.share_confidence_interval([True] * 50 + [False] * 50, 0.95)
+    assert share == 0.5 and low == pytest.approx(0.4038, abs=1e-3) and high == pytest.approx(0.5962, abs=1e-3)
+    with pytest.raises(ValueError, match="confidence"):
+        plotting.share_confidence_interval([True], confidence=0.0)
+    with pytest.raises(ValueError, match="at least one"):
+        plotting.share_confidence_interval([])
