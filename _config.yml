@@ -17,6 +17,8 @@ exclude_patterns:
   - experiments
   - _ext
   - book/_cache
+  - .pytest_cache            # written by a pytest run without -p no:cacheprovider
+  - "**/.pytest_cache"
   - "**.ipynb_checkpoints"
   - Thumbs.db
   - .DS_Store

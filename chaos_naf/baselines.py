@@ -27,7 +27,7 @@ from .region import BoxRegion
 from .systems import ControlledMap
 
 __all__ = ["linearize", "identify_affine_model", "dlqr_gain", "OGYController", "DelayedFeedbackController",
-           "ControllerBank", "closed_loop", "dfc_spectral_radius"]
+           "ControllerBank", "closed_loop", "dfc_eigenvalues", "dfc_rest_radius", "dfc_spectral_radius"]
 
 
 # ------------------------------------------------------------------------------------- checks
@@ -172,8 +172,8 @@ def dlqr_gain(A, B, Q=None, R=None) -> np.ndarray:
     return K
 
 
-def dfc_spectral_radius(A, B, K) -> float:
-    """Spectral radius of the linearised delayed-feedback loop (Pyragas 1992, for maps).
+def dfc_eigenvalues(A, B, K) -> np.ndarray:
+    """Eigenvalues of the linearised delayed-feedback loop (Pyragas 1992, for maps).
 
     With ``e_k = x_k - x*`` and ``u_k = K (x_{k-1} - x_k)``, the loop ``e_{k+1} = A e_k + B u_k`` is,
     on the augmented state ``[e_k, e_{k-1}]``,
@@ -182,7 +182,7 @@ def dfc_spectral_radius(A, B, K) -> float:
 
     A constant mode ``e_k = e_{k-1} = v`` with ``A v = v`` is an eigenvector of this matrix with
     eigenvalue 1 for every K (the difference ``x_{k-1} - x_k`` vanishes on it), so where A has an
-    eigenvalue 1 no gain brings the radius below 1. Returns the radius as a float.
+    eigenvalue 1 no gain moves it. Returns the 2n eigenvalues (complex).
     """
     A, B = _system_matrices(A, B)
     n, m = B.shape
@@ -190,8 +190,20 @@ def dfc_spectral_radius(A, B, K) -> float:
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
         raise ValueError("A and B must be finite")
     BK = B @ K
-    M = np.block([[A - BK, BK], [np.eye(n), np.zeros((n, n))]])
-    return float(np.abs(np.linalg.eigvals(M)).max())
+    return np.linalg.eigvals(np.block([[A - BK, BK], [np.eye(n), np.zeros((n, n))]]))
+
+
+def dfc_spectral_radius(A, B, K) -> float:
+    """Spectral radius of the linearised delayed-feedback loop (:func:`dfc_eigenvalues`): never
+    below 1 where A has an eigenvalue 1."""
+    return float(np.abs(dfc_eigenvalues(A, B, K)).max())
+
+
+def dfc_rest_radius(A, B, K) -> float:
+    """The largest modulus of the delayed-feedback loop's eigenvalues other than the one closest to
+    1 (:func:`dfc_eigenvalues`): what a gain can still place, where the constant mode stays at 1."""
+    values = dfc_eigenvalues(A, B, K)
+    return float(np.abs(np.delete(values, np.argmin(np.abs(values - 1)))).max())
 
 
 # --------------------------------------------------------------------------------- controllers

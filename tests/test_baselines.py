@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from chaos_naf.baselines import (ControllerBank, DelayedFeedbackController, OGYController, closed_loop,
-                                 dfc_spectral_radius, dlqr_gain, identify_affine_model, linearize)
+                                 dfc_eigenvalues, dfc_rest_radius, dfc_spectral_radius, dlqr_gain,
+                                 identify_affine_model, linearize)
 from chaos_naf.controller import Controller
 from chaos_naf.region import BoxRegion
 from chaos_naf.systems import ControlledMap, GumowskiMira
@@ -239,3 +240,12 @@ def test_bad_inputs_raise_value_error(true_model):
     for call in bad_calls:
         with pytest.raises(ValueError):
             call()
+
+
+def test_dfc_rest_radius_drops_only_the_constant_mode(gm):
+    A, B = linearize(gm, [1.0, 0.0])
+    gain = [10.0, 4.0]                       # chapter 7's working gain
+    values = dfc_eigenvalues(A, B, gain)
+    assert values.shape == (4,) and np.min(np.abs(values - 1.0)) < 1e-9   # the constant mode stays at 1
+    assert dfc_spectral_radius(A, B, gain) == pytest.approx(np.abs(values).max())
+    assert dfc_rest_radius(A, B, gain) < 1.0 <= dfc_spectral_radius(A, B, gain)
