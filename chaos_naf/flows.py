@@ -12,6 +12,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
+from .baselines import linearize
 from .systems import ControlledMap, _as_batch
 
 __all__ = ["RosslerReturnMap"]
@@ -196,16 +197,14 @@ class RosslerReturnMap(ControlledMap):
         return self._fixed_point.copy()
 
     def jacobian(self, x, h: float = 1e-6) -> np.ndarray:
-        """Ground truth for checking: ``dP/dx`` at the section state ``x`` (2,), u = 0, by central
-        differences ``(P(x + h e_j) - P(x - h e_j)) / 2h``. The four states share one stacked
-        integration, so they share its step sizes and the difference does not see the step control."""
+        """Ground truth for checking: ``dP/dx`` at the section state ``x`` (2,), u = 0, by the central
+        differences of :func:`~chaos_naf.baselines.linearize`. Its perturbed states go through one
+        ``step``, hence one stacked integration: they share its step sizes, so the difference does
+        not see the step control."""
         state = np.asarray(x, dtype=float)
         if state.shape != (2,) or not np.all(np.isfinite(state)):
             raise ValueError(f"x must be two finite numbers (x, z); got {x!r}")
-        h = _positive("h", h)
-        eye = np.eye(2)
-        images = self.step(np.concatenate([state + h * eye, state - h * eye]))
-        return (images[:2] - images[2:]).T / (2.0 * h)
+        return linearize(self, state, h=_positive("h", h))[0]
 
     def parameters(self) -> dict:
         return {"a": self.a, "b": self.b, "c": self.c, "input_gain": self.input_gain,
