@@ -452,7 +452,7 @@ def _read_summary(folder: Path) -> dict:
 
 def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> dict:
     """Greedy metrics from x0 = [0.2, 1.8] and from ``starts`` (B, n) for one controller."""
-    from .evaluate import PAPER_START, closed_loop_metrics, rollout
+    from .evaluate import closed_loop_metrics, rollout
     from .trainer import _true_points
 
     region = controller.region
@@ -472,8 +472,8 @@ def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> 
            "final_distance_to_estimate": metrics["final_distance_to_estimate"],
            "final_distance_to_true_fixed_point": metrics.get("final_distance_to_true_fixed_point"),
            "steady_abs_u": metrics["steady_abs_u"]}
-    if system.state_dim == len(PAPER_START):
-        paper = rollout(system, region, reward, policy, PAPER_START[None, None, :], steps)
+    if system.reference_start is not None:
+        paper = rollout(system, region, reward, policy, system.reference_start[None, None, :], steps)
         final = paper.final_state[0, 0]
         row["paper_start_final_state"] = final.tolist()
         row["paper_start_inside"] = bool(region.contains(final))

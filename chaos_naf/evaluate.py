@@ -7,13 +7,13 @@ import numpy as np
 
 from .region import BoxRegion
 from .reward import QuadraticReward
-from .systems import ControlledMap
+from .systems import ControlledMap, GumowskiMira
 
 __all__ = ["Rollout", "rollout", "random_starts", "closed_loop_metrics", "grid_over_region",
            "PAPER_START"]
 
 #: The initial state of Fig. 7.
-PAPER_START = np.array([0.2, 1.8])
+PAPER_START = GumowskiMira.reference_start
 
 #: A policy maps transformed states of shape (E, B, n) to inputs of shape (E, B, m).
 Policy = Callable[[np.ndarray], np.ndarray]

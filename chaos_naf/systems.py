@@ -39,6 +39,9 @@ class ControlledMap(ABC):
     state_dim: int
     input_dim: int
     name: str = "map"
+    #: A start whose closed loop the evaluation reports separately (the paper's Fig. 7 start for
+    #: the Gumowski–Mira map), or None. It must lie in the map's basin.
+    reference_start: np.ndarray | None = None
 
     def step(self, x, u=None) -> np.ndarray:
         """One step for N states at once: ``x`` of shape (N, n), ``u`` of shape (N, m) or None (u = 0).
@@ -83,6 +86,8 @@ class GumowskiMira(ControlledMap):
     state_dim = 2
     input_dim = 1
     name = "gumowski-mira"
+    reference_start = np.array([0.2, 1.8])     # x0 of the paper's Fig. 7
+    reference_start.flags.writeable = False     # shared by every instance (and evaluate.PAPER_START)
 
     def __init__(self, b: float = 0.008, eta: float = -0.8, input_gain: float = 0.1):
         _check_finite(b=b, eta=eta, input_gain=input_gain)

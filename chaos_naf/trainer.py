@@ -11,10 +11,9 @@ from tqdm import tqdm
 
 from .buffer import Batch, ReplayBuffers
 from .config import Config
-from .evaluate import PAPER_START, closed_loop_metrics, grid_over_region, random_starts, rollout
+from .evaluate import closed_loop_metrics, grid_over_region, random_starts, rollout
 from .network import NAFEnsemble
 from .noise import ou_paths
-from .systems import GumowskiMira
 from .task import Task, make_task
 
 __all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS",
@@ -227,11 +226,10 @@ class _Learners:
         heads = self.network.evaluate(np.broadcast_to(grid, (len(self.streams), *grid.shape)))
         metrics["max_value"] = heads["value"].max(axis=1)
         metrics["max_P"] = np.linalg.eigvalsh(heads["P"]).max(axis=(1, 2))
-        if with_paper_start and isinstance(system, GumowskiMira):
-            # The paper's Fig. 7 start belongs to its map; on another 2-D map (Henon) it may lie
-            # outside the basin and diverge.
-            paper = rollout(system, region, reward, self.network.act,
-                            np.broadcast_to(PAPER_START, (len(self.streams), 1, 2)), config.steps_per_behaviour)
+        if with_paper_start and system.reference_start is not None:
+            # The start belongs to its map (the paper's Fig. 7 x0): on Henon it would diverge.
+            start = np.broadcast_to(system.reference_start, (len(self.streams), 1, system.state_dim))
+            paper = rollout(system, region, reward, self.network.act, start, config.steps_per_behaviour)
             metrics["paper_start_final_state"] = paper.final_state[:, 0]
             metrics["paper_start_final_input"] = paper.final_input[:, 0, :]
         return metrics

@@ -165,3 +165,11 @@ def test_uncontrolled_orbit_is_chaotic_and_bounded(gm):
     assert orbit[-1000:].std(axis=0).min() > 0.5
     near = np.abs(orbit - [1.0, 0.0]).max(axis=1) <= 1
     assert 0 < near.mean() < 1
+
+
+def test_only_the_papers_map_carries_the_fig7_start():
+    from chaos_naf.systems import Henon, Logistic
+
+    np.testing.assert_array_equal(GumowskiMira().reference_start, [0.2, 1.8])
+    assert not GumowskiMira.reference_start.flags.writeable
+    assert Henon().reference_start is None and Logistic().reference_start is None
