@@ -1,6 +1,7 @@
 """Ablations of the ``bias-removal`` method: which of its changes does what (ours)."""
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import numpy as np
@@ -9,7 +10,7 @@ from .cache import cached_train
 from .config import Config
 from .plotting import share_confidence_interval
 
-__all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations"]
+__all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations", "variant_result"]
 
 #: Variant name → Config of that variant, given the number of behaviours.
 ABLATIONS = {
@@ -57,8 +58,27 @@ def ablation_row(result) -> dict:
     return row
 
 
+def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", progress: bool = True):
+    """The TrainingResult of one variant, through the cache.
+
+    ``bias-removal`` without retraining only post-processes its first stage, which is the paper's
+    method with the same settings: that stage is trained (or read from the cache) under the
+    ``paper`` config, so a variant and its twin without bias removal share one training, and the
+    probes, bias removal and self-check of :func:`~chaos_naf.improvement.retrain_failures` run on
+    a copy. The result equals ``train(config, seeds)``.
+    """
+    if config.method != "bias-removal" or config.retrain_attempts > 0:
+        return cached_train(config, seeds, cache_dir, progress)
+    from .improvement import retrain_failures
+
+    stage = cached_train(config.replace(method="paper"), seeds, cache_dir, progress)
+    result = dataclasses.replace(stage, config=config, final=dict(stage.final))
+    retrain_failures(result, train_again=None, progress=progress)   # no attempts: never called
+    return result
+
+
 def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, cache_dir="_cache",
                   progress: bool = True) -> dict:
-    """Train every variant on the same seeds (through the cache) and return name → row."""
-    return {name: ablation_row(cached_train(ablation_config(name, behaviours), seeds, cache_dir, progress))
+    """Every variant on the same seeds (:func:`variant_result`), as name → row."""
+    return {name: ablation_row(variant_result(ablation_config(name, behaviours), seeds, cache_dir, progress))
             for name in names}

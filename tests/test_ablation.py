@@ -1,6 +1,7 @@
 """The ablation variants of the bias-removal method: each changes one thing at a time."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from chaos_naf.ablation import ABLATIONS, ablation_config, ablation_row
@@ -36,3 +37,22 @@ def test_row_shares_lie_in_their_intervals(tiny_config, tiny_task):
         mean, low, high = row[key]
         assert 0.0 <= mean <= 1.0 and low <= mean <= high
     assert row["wall_time_s"] > 0
+
+
+def test_bias_removal_without_retraining_reuses_the_paper_stage(tiny_config, tiny_task, tmp_path, monkeypatch):
+    import chaos_naf.ablation as ablation
+    import chaos_naf.task as task_module
+
+    config = Config.for_method("bias-removal", **{k: getattr(tiny_config, k) for k in (
+        "behaviours", "steps_per_behaviour", "update_interval", "observe_initial", "observe_steps",
+        "eval_starts", "final_eval_starts", "learning_starts")}, retrain_attempts=0, probe_steps=50)
+    direct = train(config, [0, 1], task=tiny_task, progress=False)
+    monkeypatch.setattr(task_module, "estimate_fixed_points", lambda *a, **k: tiny_task.estimate)
+    derived = ablation.variant_result(config, [0, 1], tmp_path, progress=False)
+    assert len(list(tmp_path.glob("train-*.npz"))) == 1          # only the paper-method stage is trained
+    assert derived.config == config
+    for key, values in direct.final.items():
+        np.testing.assert_array_equal(np.asarray(derived.final[key]), np.asarray(values))
+    np.testing.assert_array_equal(derived.bias, direct.bias)
+    np.testing.assert_array_equal(derived.self_check_passed, direct.self_check_passed)
+    np.testing.assert_array_equal(derived.first_attempt_policy_capture, direct.first_attempt_policy_capture)
