@@ -31,11 +31,15 @@ from tqdm import tqdm
 
 from .evaluate import rollout
 
-__all__ = ["ProbeResult", "probe_settled_points", "fixed_point_from_settled", "remove_bias", "self_check",
+__all__ = ["ProbeResult", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled", "remove_bias", "self_check",
            "retrain_failures", "RETRAIN_SEED_STRIDE"]
 
 #: A retrained learner's seed is ``seed + RETRAIN_SEED_STRIDE * attempt``.
 RETRAIN_SEED_STRIDE = 1_000_003
+
+
+#: The self-check's limit on the steady input: the goal's |u| < 1e-3, with no knowledge of the map.
+SELF_CHECK_MAX_INPUT = 1e-3
 
 
 class ProbeResult(NamedTuple):
@@ -177,7 +181,7 @@ class _BiasedPolicy:
 def self_check(result) -> np.ndarray:
     """Truth-free check per learner (E,): in ``config.self_check_runs`` greedy runs of the
     bias-removed controller from random starts on the attractor, does every run end in D with
-    ``|u| < 1e-3``? Uses the learner's own ``check`` stream, so it does not depend on E."""
+    ``|u| < SELF_CHECK_MAX_INPUT``? Uses the learner's own ``check`` stream, so it does not depend on E."""
     from .evaluate import random_starts
     from .trainer import LearnerStreams
 
@@ -187,7 +191,7 @@ def self_check(result) -> np.ndarray:
                            config.init_high, config.start_burn_in)
     policy = _BiasedPolicy(result.network, result.bias)
     run = rollout(system, region, reward, policy.act, starts, config.steps_per_behaviour)
-    held = region.contains(run.final_state) & (np.abs(run.final_input).max(axis=-1) < 1e-3)
+    held = region.contains(run.final_state) & (np.abs(run.final_input).max(axis=-1) < SELF_CHECK_MAX_INPUT)
     return held.all(axis=1)
 
 
