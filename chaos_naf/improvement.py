@@ -31,8 +31,8 @@ from tqdm import tqdm
 
 from .evaluate import rollout
 
-__all__ = ["ProbeResult", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled", "remove_bias", "self_check",
-           "retrain_failures", "RETRAIN_SEED_STRIDE"]
+__all__ = ["ProbeResult", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
+           "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE"]
 
 #: A retrained learner's seed is ``seed + RETRAIN_SEED_STRIDE * attempt``.
 RETRAIN_SEED_STRIDE = 1_000_003
