@@ -1,8 +1,18 @@
 """chaos_naf: model-free control of chaos with continuous deep Q-learning (Ikemoto & Ushio).
 
+The package has three wings, and imports run one way (``runs`` → ``ours`` → ``paper``):
+
+* :mod:`chaos_naf.paper` — the paper's method and nothing else: the controlled map, region
+  estimation (Sec. II), reward, NAF network, replay buffer, noise, Algorithm 1, the greedy
+  closed-loop engine, the controller file and the gymnasium environment;
+* :mod:`chaos_naf.ours` — our additions: the method registry and :class:`Config`, bias removal and
+  restarts, classical baselines, more maps, a Poincaré map of a flow, robustness, re-learning;
+* :mod:`chaos_naf.runs` — run infrastructure: the result cache, the book's runs, ablations, the
+  run folder, outcome criteria and intervals, plotting and the command line.
+
 The names below are imported on first use, so ``import chaos_naf`` stays light (no torch until a
 name that needs it is touched). Importing the package registers the gymnasium environment
-``"chaos_naf/GumowskiMira-v0"`` (:class:`chaos_naf.env.GumowskiMiraEnv`).
+``"chaos_naf/GumowskiMira-v0"`` (:class:`chaos_naf.paper.env.GumowskiMiraEnv`).
 """
 from __future__ import annotations
 
@@ -12,24 +22,32 @@ __version__ = "0.1.0"
 
 #: Public name → the module that defines it.
 _EXPORTS = {
-    "Config": "config",
-    "METHODS": "config",
-    "train": "trainer",
-    "TrainingResult": "trainer",
-    "Controller": "controller",
-    "ControllerFileError": "controller",
-    "GumowskiMira": "systems",
-    "Henon": "systems",
-    "Logistic": "systems",
-    "Rescaled": "systems",
-    "RosslerReturnMap": "flows",
-    "ControlledMap": "systems",
-    "BoxRegion": "region",
-    "estimate_fixed_points": "region",
-    "QuadraticReward": "reward",
-    "NAFEnsemble": "network",
-    "make_task": "task",
-    "GumowskiMiraEnv": "env",
+    # the paper's method (chaos_naf.paper)
+    "AlgorithmConfig": "paper.config",
+    "TrainingResult": "paper.algorithm",
+    "Controller": "paper.controller",
+    "ControllerFileError": "paper.controller",
+    "ControlledMap": "paper.systems",
+    "GumowskiMira": "paper.systems",
+    "BoxRegion": "paper.region",
+    "estimate_fixed_points": "paper.region",
+    "QuadraticReward": "paper.reward",
+    "NAFEnsemble": "paper.network",
+    "make_task": "paper.task",
+    "ControlLaw": "paper.evaluation",
+    "closed_loop": "paper.evaluation",
+    "simulate": "paper.evaluation",
+    "GumowskiMiraEnv": "paper.env",
+    # the methods and our additions (chaos_naf.ours)
+    "Config": "ours.methods",
+    "METHODS": "ours.methods",
+    "train": "ours.methods",
+    "Henon": "ours.maps",
+    "Logistic": "ours.maps",
+    "Rescaled": "ours.maps",
+    "RosslerReturnMap": "ours.flows",
+    # run infrastructure (chaos_naf.runs)
+    "cached_train": "runs.cache",
 }
 
 __all__ = ["__version__", *_EXPORTS]
@@ -53,7 +71,7 @@ def _register_env() -> None:
 
     env_id = "chaos_naf/GumowskiMira-v0"
     if env_id not in gymnasium.registry:
-        gymnasium.register(id=env_id, entry_point="chaos_naf.env:GumowskiMiraEnv")
+        gymnasium.register(id=env_id, entry_point="chaos_naf.paper.env:GumowskiMiraEnv")
 
 
 _register_env()

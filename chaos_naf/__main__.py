@@ -1,7 +1,7 @@
-"""``python -m chaos_naf``: the ``chaos-naf`` command line (see :mod:`chaos_naf.cli`)."""
+"""``python -m chaos_naf``: the ``chaos-naf`` command line (see :mod:`chaos_naf.runs.cli`)."""
 import sys
 
-from .cli import main
+from .runs.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

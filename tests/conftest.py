@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from chaos_naf.config import Config
-from chaos_naf.region import estimate_fixed_points
-from chaos_naf.systems import GumowskiMira
-from chaos_naf.task import make_task
+from chaos_naf import Config
+from chaos_naf.paper.region import estimate_fixed_points
+from chaos_naf.paper.systems import GumowskiMira
+from chaos_naf.paper.task import make_task
 
 # The networks are tiny: on a shared 2-core machine torch's default intra-op threads oversubscribe
 # the cores and make every small matmul and backward ~50x slower (measured: a 4-learner behaviour

@@ -1,14 +1,12 @@
 """Ablations of the ``bias-removal`` method: which of its changes does what (ours)."""
 from __future__ import annotations
 
-import dataclasses
 from typing import Sequence
 
-import numpy as np
-
+from ..ours.bias_removal import BiasRemovalResult, retrain_failures
+from ..ours.methods import Config
 from .cache import cached_train
-from .config import Config
-from .plotting import share_confidence_interval
+from .outcomes import captures, precise, precise_from_reference_start, share_confidence_interval
 
 __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations", "variant_result"]
 
@@ -40,19 +38,13 @@ def ablation_row(result) -> dict:
     within 1e-3 of a true fixed point with steady |u| < 1e-3 (from >= 90 % of starts, and from
     x0 = [0.2, 1.8]), each as a share with its 99 % Wilson interval, and the wall time."""
     final = result.final
-    capture = final["capture_fraction"] >= 0.9
-    policy_capture = final["capture_fraction"] if result.first_attempt_policy_capture is None \
-        else result.first_attempt_policy_capture
-    policy_captures = policy_capture >= 0.9
-    precise = capture & (np.nan_to_num(final["final_distance_to_true_fixed_point"], nan=1.0) < 1e-3) \
-        & (np.nan_to_num(final["steady_abs_u"], nan=1.0) < 1e-3)
-    ends = final["paper_start_final_state"]
-    truth = result.task.system.true_fixed_points()
-    end_distance = np.linalg.norm(ends[:, None, :] - truth[None], axis=-1).min(axis=1)
-    from_paper_start = (end_distance < 1e-3) & (np.abs(final["paper_start_final_input"]).max(axis=1) < 1e-3)
+    policy_final = final
+    if isinstance(result, BiasRemovalResult) and result.first_attempt_policy_capture is not None:
+        policy_final = {"capture_fraction": result.first_attempt_policy_capture}
     row = {}
-    for name, flags in (("policy capture", policy_captures), ("capture", capture), ("precise", precise),
-                        ("precise from x0", from_paper_start)):
+    for name, flags in (("policy capture", captures(policy_final)), ("capture", captures(final)),
+                        ("precise", precise(final)),
+                        ("precise from x0", precise_from_reference_start(final, result.task.system))):
         row[name] = share_confidence_interval(flags)
     row["wall_time_s"] = result.wall_time_s
     return row
@@ -67,12 +59,10 @@ def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", pro
     probes, bias removal and self-check of :func:`~chaos_naf.improvement.retrain_failures` run on
     a copy. The result equals ``train(config, seeds)``.
     """
-    if config.method != "bias-removal" or config.retrain_attempts > 0:
+    if config.method != "bias-removal" or config.retrain_attempts > 0 or config.restart_checks:
         return cached_train(config, seeds, cache_dir, progress)
-    from .improvement import retrain_failures
-
-    stage = cached_train(config.replace(method="paper"), seeds, cache_dir, progress)
-    result = dataclasses.replace(stage, config=config, final=dict(stage.final))
+    stage = cached_train(config.replace(method="paper", restart_checks=()), seeds, cache_dir, progress)
+    result = BiasRemovalResult.from_stage(stage, config=config)
     retrain_failures(result, train_again=None, progress=progress)   # no attempts: never called
     return result
 

@@ -27,8 +27,8 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from .config import Config
-from .evaluate import random_starts
+from .config import AlgorithmConfig as Config
+from .evaluation import random_starts
 from .task import Task, make_task
 
 __all__ = ["GumowskiMiraEnv", "ENV_ID"]

@@ -1,7 +1,7 @@
 """Continuous-time chaotic flows controlled through a Poincaré map (ours, not the paper's).
 
 The paper's conclusion names continuous-time systems through a Poincaré map as future work. A
-flow becomes a :class:`~chaos_naf.systems.ControlledMap` by taking the state at its successive
+flow becomes a :class:`~chaos_naf.paper.systems.ControlledMap` by taking the state at its successive
 crossings of a section as the discrete state: ``x_{k+1} = P(x_k, u_k)`` is where the orbit that
 starts at ``x_k`` on the section next crosses it, with the input ``u_k`` held constant during the
 return. The learning method sees only :meth:`ControlledMap.step`, so the trainer is unchanged.
@@ -12,8 +12,9 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
+from ..paper.systems import ControlledMap
+from ..paper.validation import as_batch, check_number
 from .baselines import linearize
-from .systems import ControlledMap, _as_batch
 
 __all__ = ["RosslerReturnMap"]
 
@@ -22,17 +23,11 @@ _METHODS = ("RK23", "RK45", "DOP853")
 
 
 def _finite(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not np.isfinite(value):
-        raise ValueError(f"{name} must be a finite number; got {value!r}")
-    return float(value)
+    return check_number(name, value)
 
 
 def _positive(name: str, value) -> float:
-    value = _finite(name, value)
-    if value <= 0:
-        raise ValueError(f"{name} must be positive; got {value!r}")
-    return value
+    return check_number(name, value, low=0, low_open=True)
 
 
 def _section_event(copy: int):
@@ -157,7 +152,7 @@ class RosslerReturnMap(ControlledMap):
 
     def return_times(self, x, u=None) -> np.ndarray:
         """Time of flight from each state of ``x`` (N, 2) to its next crossing of the section."""
-        states = _as_batch("x", x, self.state_dim)
+        states = as_batch("x", x, self.state_dim)
         inputs = np.zeros((len(states), 1)) if u is None else np.asarray(u, dtype=float).reshape(len(states), 1)
         return self._returns(states, inputs)[1]
 

@@ -1,32 +1,32 @@
-"""Algorithm 1 (continuous deep Q-learning for chaos control) for E learners in lock-step."""
+"""Algorithm 1 (continuous deep Q-learning for chaos control) for E learners in lock-step.
+
+The loop of :func:`train` holds only the algorithm. What a method built on it adds during training
+(our restarts, a progress log) enters through ``hooks`` called at the end of every behaviour
+(:class:`BehaviourHook`); what it adds afterwards (our bias removal) works on the returned
+:class:`TrainingResult`. The registry of methods is :mod:`chaos_naf.ours.methods`.
+"""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol, Sequence
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from .buffer import Batch, ReplayBuffers
-from .config import Config
-from .evaluate import closed_loop_metrics, grid_over_region, random_starts, rollout
+from .config import AlgorithmConfig
+from .evaluation import (GreedyPolicy, closed_loop, closed_loop_metrics, grid_over_region, random_starts,
+                         true_fixed_points_or_none)
 from .network import NAFEnsemble
 from .noise import ou_paths
 from .task import Task, make_task
+from .validation import check_integer
 
-__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS",
-           "RESTART_SEED_STRIDE", "RESTART_BELOW"]
-
-#: A learner restarted by ``config.restart_checks`` continues from seed ``seed + RESTART_SEED_STRIDE``
-#: (its current seed plus the stride, once per restart). The stride differs from the bias-removal
-#: method's retraining stride, so a restart and a retraining never repeat the same learner.
-RESTART_SEED_STRIDE = 100003
-
-#: ``config.restart_checks``: a learner whose greedy policy ends in D from fewer than this share of
-#: its evaluation starts is restarted (one that holds the state from half of its starts is learning).
-RESTART_BELOW = 0.5
+__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
+           "BehaviourEnd", "BehaviourHook", "greedy_metrics", "value_extremes", "torch_threads_for"]
 
 #: Per-behaviour records, each an array of shape (M, E).
 HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
@@ -43,9 +43,7 @@ class LearnerStreams:
     NAMES = ("init", "start", "noise", "replay", "eval", "check")
 
     def __init__(self, seed: int):
-        if not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"a seed must be a non-negative integer; got {seed!r}")
-        self.seed = int(seed)
+        self.seed = check_integer("a seed", seed, 0)
         children = np.random.SeedSequence(self.seed).spawn(len(self.NAMES))
         for name, child in zip(self.NAMES, children):
             setattr(self, name, np.random.Generator(np.random.PCG64(child)))
@@ -96,41 +94,37 @@ def td_targets(reward: torch.Tensor, next_value: torch.Tensor, terminal: torch.T
 
 @dataclass
 class TrainingResult:
-    """What :func:`train` returns."""
+    """What :func:`train` returns (a method may return a subclass with more per-learner records)."""
 
-    config: Config
+    config: AlgorithmConfig
     seeds: list
     task: Task
     network: NAFEnsemble
     history: dict               #: name → array (M, E), see HISTORY_KEYS
     final: dict                 #: name → array (E,), greedy metrics after the last behaviour
     wall_time_s: float
-    bias: np.ndarray = field(default=None)  #: (E, m) input offset removed by the ``bias-removal`` method
-    fixed_point_estimates: np.ndarray = field(default=None)  #: (E, n) closed-loop estimates (bias-removal)
-    self_check_passed: np.ndarray = field(default=None)  #: (E,) bias-removal's truth-free self-check
-    attempts: np.ndarray = field(default=None)       #: (E,) trainings per learner (1 + retrainings)
-    trained_seeds: list = field(default=None)        #: the seed each learner's final network was trained from
-    restarts: np.ndarray = field(default=None)       #: (E,) restarts within the last training (``restart_checks``)
-    #: (E,) bias-removal: capture fraction of the bias-removed controller before any retraining
-    first_attempt_capture: np.ndarray = field(default=None)
-    #: (E,) bias-removal: capture fraction of the learned policy mu(s) itself (no bias removed) after
-    #: the first training, from the ``final_eval_starts`` starts: what NAF learning alone achieved
-    first_attempt_policy_capture: np.ndarray = field(default=None)
+    #: the seed each learner's final network was trained from (a hook may restart a learner)
+    trained_seeds: list | None = None
+    #: (E, m) an input offset removed from the learned policy by a method built on Algorithm 1
+    #: (None: the policy as learned, the paper's controller)
+    bias: np.ndarray | None = None
 
     def __post_init__(self):
-        if self.attempts is None:
-            self.attempts = np.ones(len(self.seeds), dtype=np.int64)
         if self.trained_seeds is None:
             self.trained_seeds = list(self.seeds)
-        if self.restarts is None:
-            self.restarts = np.zeros(len(self.seeds), dtype=np.int64)
+
+    def learner_record(self, i: int) -> dict:
+        """What a method records about learner ``i`` beyond its metrics (for files and summaries)."""
+        return {"trained_seed": int(self.trained_seeds[i])}
 
 
-class _Learners:
-    """The state of E learners that Algorithm 1 updates: networks, targets, optimiser, buffers."""
+class Learners:
+    """The state of E learners that Algorithm 1 updates: networks, targets, optimiser, buffers, and
+    the seed each learner's streams come from (``seeds``, changed by :meth:`restart`)."""
 
-    def __init__(self, config: Config, task: Task, streams: Sequence[LearnerStreams]):
+    def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
         self.config, self.task, self.streams = config, task, list(streams)
+        self.seeds = [s.seed for s in self.streams]
         n, m = task.system.state_dim, task.system.input_dim
         self.network = NAFEnsemble([s.init for s in streams], n, m, config.hidden, config.mu_scale, config.device)
         self.target = self.network.clone_params()                       # line 3
@@ -144,6 +138,7 @@ class _Learners:
         streams = [LearnerStreams(seed) for seed in seeds]
         for row, stream in zip(rows, streams):
             self.streams[row] = stream
+            self.seeds[row] = stream.seed
         self.network.reinitialise(rows, [s.init for s in streams])
         with torch.no_grad():
             for theta, theta_minus in zip(self.network.params, self.target):
@@ -218,32 +213,75 @@ class _Learners:
 
     def greedy_metrics(self, count: int, generators, with_paper_start: bool = False) -> dict:
         """Greedy behaviours from ``count`` random starts per learner, plus value-function extremes."""
-        config, (system, region, reward, _) = self.config, self.task
-        starts = random_starts(system, generators, count, config.init_low, config.init_high, config.start_burn_in)
-        result = rollout(system, region, reward, self.network.act, starts, config.steps_per_behaviour)
-        metrics = closed_loop_metrics(result, region, _true_points(system))
-        grid = grid_over_region(region, config.eval_grid)
-        heads = self.network.evaluate(np.broadcast_to(grid, (len(self.streams), *grid.shape)))
-        metrics["max_value"] = heads["value"].max(axis=1)
-        metrics["max_P"] = np.linalg.eigvalsh(heads["P"]).max(axis=(1, 2))
-        if with_paper_start and system.reference_start is not None:
-            # The start belongs to its map (the paper's Fig. 7 x0): on Henon it would diverge.
-            start = np.broadcast_to(system.reference_start, (len(self.streams), 1, system.state_dim))
-            paper = rollout(system, region, reward, self.network.act, start, config.steps_per_behaviour)
-            metrics["paper_start_final_state"] = paper.final_state[:, 0]
-            metrics["paper_start_final_input"] = paper.final_input[:, 0, :]
+        metrics = greedy_metrics(self.config, self.task, self.network.act, generators, count, with_paper_start)
+        metrics.update(value_extremes(self.network, self.task.region, self.config.eval_grid))
         return metrics
 
 
-def _true_points(system):
+def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: int,
+                   with_reference_start: bool = False) -> dict:
+    """The greedy closed loop ``u = act(phi(x))`` in D, 0 outside, of E learners (``act``: (E, B, n) →
+    (E, B, m)) for K steps from ``count`` random starts each (drawn from ``generators``, one per
+    learner), summarised by :func:`~chaos_naf.paper.evaluation.closed_loop_metrics`; with
+    ``with_reference_start``, also the final state and input from the system's reference start
+    (the paper's Fig. 7 x0 on the Gumowski–Mira map; on Hénon it would diverge)."""
+    system, region, reward, _ = task
+    E = len(generators)
+    starts = random_starts(system, generators, count, config.init_low, config.init_high, config.start_burn_in)
+    policy = GreedyPolicy(act, region, E, system.input_dim)
+    loop = closed_loop(system, policy, starts.reshape(-1, system.state_dim), config.steps_per_behaviour,
+                       region=region, reward=reward)
+    if loop.diverged.any():
+        raise FloatingPointError("the closed loop produced a non-finite state")
+    metrics = closed_loop_metrics(loop, region, true_fixed_points_or_none(system), E)
+    if with_reference_start and system.reference_start is not None:
+        start = np.broadcast_to(system.reference_start, (E, system.state_dim))
+        paper = closed_loop(system, policy, start, config.steps_per_behaviour, region=region, reward=reward)
+        if paper.diverged.any():
+            raise FloatingPointError("the closed loop produced a non-finite state")
+        metrics["paper_start_final_state"] = paper.final_state
+        metrics["paper_start_final_input"] = paper.final_input
+    return metrics
+
+
+def value_extremes(network: NAFEnsemble, region, points: int) -> dict:
+    """The largest V and the largest eigenvalue of P over a ``points`` × ``points`` grid of D', per learner."""
+    grid = grid_over_region(region, points)
+    heads = network.evaluate(np.broadcast_to(grid, (network.n_learners, *grid.shape)))
+    return {"max_value": heads["value"].max(axis=1), "max_P": np.linalg.eigvalsh(heads["P"]).max(axis=(1, 2))}
+
+
+class BehaviourEnd(NamedTuple):
+    """What a :class:`BehaviourHook` sees at the end of behaviour ``index`` (0-based)."""
+
+    index: int
+    history: dict          #: the records so far (rows ``0..index`` filled), name → (M, E)
+    metrics: dict          #: the greedy metrics just measured, name → (E,)
+    learners: Learners     #: the learners themselves (a hook may :meth:`~Learners.restart` some)
+
+
+class BehaviourHook(Protocol):
+    """Called by :func:`train` at the end of every behaviour, after its greedy evaluation."""
+
+    def __call__(self, end: BehaviourEnd) -> None: ...
+
+
+@contextmanager
+def torch_threads_for(config: AlgorithmConfig):
+    """Run torch on one CPU thread inside the block (the tensors are tiny: extra threads only
+    contend, 10-40x slower on a loaded machine), and restore the previous count after it."""
+    threads = torch.get_num_threads()
+    if torch.device(config.device).type == "cpu":
+        torch.set_num_threads(1)
     try:
-        return system.true_fixed_points()
-    except NotImplementedError:
-        return None
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
-def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task | None = None,
-          progress: bool = True, initial_params: Sequence[torch.Tensor] | None = None) -> TrainingResult:
+def train(config: AlgorithmConfig | None = None, seeds: Sequence[int] = (0,), *, task: Task | None = None,
+          progress: bool = True, initial_params: Sequence[torch.Tensor] | None = None,
+          hooks: Sequence[BehaviourHook] = ()) -> TrainingResult:
     """Algorithm 1 for ``len(seeds)`` independent learners stepped together.
 
     Each learner has its own network, target network, optimiser state, replay buffer, exploration
@@ -253,43 +291,32 @@ def train(config: Config = Config(), seeds: Sequence[int] = (0,), *, task: Task 
     transitions of those greedy behaviours that start in D (our reading of Fig. 6: "the mean of the
     immediate rewards obtained within 10800 transitions after each learning episode");
     ``history["training_reward"]`` is the other reading, the mean reward of the transitions stored
-    during the exploring behaviour itself.
+    during the exploring behaviour itself. ``hooks`` are called at the end of every behaviour.
 
-    ``initial_params`` (ours, for learning that continues on a changed plant) warm-starts the
+    ``initial_params`` (for learning that continues on a changed plant) warm-starts the
     learners: weight tensors in the order and shapes of :attr:`NAFEnsemble.params`, learner i in
-    row i (e.g. rows of a trained result's ``network.params``), copied into both the network and
-    the target network before the first behaviour. The optimiser state, the replay buffers and
-    the random streams start fresh. Learners that ``bias-removal`` retrains after a failed
-    self-check start from their fresh seed's initialisation, not from ``initial_params``.
+    row i, copied into both the network and the target network before the first behaviour. The
+    optimiser state, the replay buffers and the random streams start fresh.
+
+    This is the paper's method only; ``chaos_naf.train`` runs the method named by ``config.method``.
     """
+    config = AlgorithmConfig() if config is None else config
+    seeds = list(seeds)
     if len(seeds) == 0:
         raise ValueError("train needs at least one seed")
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct; got {list(seeds)}")
     streams = [LearnerStreams(seed) for seed in seeds]
-    threads = torch.get_num_threads()
-    if torch.device(config.device).type == "cpu":
-        # The tensors are tiny: extra threads only contend, 10-40x slower on a loaded machine.
-        torch.set_num_threads(1)
-    try:
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct; got {seeds}")
+    with torch_threads_for(config):
         task = task if task is not None else make_task(config)             # line 4
-        result = _train_ensemble(config, streams, task, progress, initial_params)
-        if config.method == "bias-removal":
-            from .improvement import retrain_failures
-            retrain_failures(result, lambda retry_seeds: _train_ensemble(
-                config, [LearnerStreams(seed) for seed in retry_seeds], task, progress), progress)
-    finally:
-        torch.set_num_threads(threads)
-    return result
+        return _train_ensemble(config, streams, task, progress, initial_params, hooks)
 
 
-def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Task, progress: bool,
-                    initial_params: Sequence[torch.Tensor] | None = None) -> TrainingResult:
+def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], task: Task, progress: bool,
+                    initial_params: Sequence[torch.Tensor] | None, hooks: Sequence[BehaviourHook]) -> TrainingResult:
     started = time.perf_counter()
     seeds = [s.seed for s in streams]
-    learners = _Learners(config, task, streams)                             # lines 1–3
-    current_seeds = list(seeds)
-    restarts = np.zeros(len(seeds), dtype=np.int64)
+    learners = Learners(config, task, streams)                              # lines 1–3
     if initial_params is not None:
         learners.network.load_learner_params(initial_params)  # checks count and shapes
         learners.target = learners.network.clone_params()     # line 3 for the warm start
@@ -306,15 +333,8 @@ def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Tas
                     "steady_abs_u", "max_value", "max_P"):
             if key in metrics:
                 history[key][episode] = metrics[key]
-        if episode + 1 in config.restart_checks and episode + 1 < config.behaviours:
-            # Ours, not the paper's: a truth-free check (does the greedy state stay in the
-            # estimated D?) that replaces learners stuck where leaving D looks as good as staying.
-            failed = np.flatnonzero(metrics["capture_fraction"] < RESTART_BELOW)
-            if failed.size:
-                for row in failed:
-                    current_seeds[row] += RESTART_SEED_STRIDE
-                learners.restart(failed, [current_seeds[row] for row in failed])
-                restarts[failed] += 1
+        for hook in hooks:
+            hook(BehaviourEnd(episode, history, metrics, learners))
         if progress:
             rewards = metrics["mean_reward"][np.isfinite(metrics["mean_reward"])]
             bar.set_postfix(capture=f"{np.mean(metrics['capture_fraction']):.2f}",
@@ -322,4 +342,4 @@ def _train_ensemble(config: Config, streams: Sequence[LearnerStreams], task: Tas
     final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in learners.streams],
                                     with_paper_start=True)
     return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started,
-                          trained_seeds=current_seeds, restarts=restarts)
+                          trained_seeds=list(learners.seeds))

@@ -1,40 +1,38 @@
 """Ours, not the paper's: trained learners that keep learning on a changed plant.
 
 A model-free learner adapts the way it learned: it re-estimates the region D from uncontrolled
-data of the new plant (:func:`~chaos_naf.task.make_task`) and continues Algorithm 1 from its
-trained weights (:func:`~chaos_naf.trainer.train` with ``initial_params``). A ``bias-removal``
+data of the new plant (:func:`~chaos_naf.paper.task.make_task`) and continues training from its
+trained weights (:func:`~chaos_naf.ours.methods.train` with ``initial_params``). A ``bias-removal``
 learner also re-runs its closed-loop probe and bias removal on the new plant at the end of every
 fine-tuning, and :func:`relearn` measures that probe on its own (no learning) as stage 0.
 
 :func:`relearn` returns the controller of every selected learner after 0, 1, ..., M behaviours of
 fine-tuning. Stage m is a run of m behaviours from the trained weights with the same seeds, so
 its first m - 1 behaviours are exactly stage m - 1's: the stages are the snapshots of one
-continuing run (it costs M (M + 1) / 2 behaviours instead of M). The result is cached in one
-``.npz`` file, written atomically, whose key covers the training key of
-:func:`~chaos_naf.cache.cache_key`, the starting weights and this module's source.
+continuing run (it costs M (M + 1) / 2 behaviours instead of M).
+:func:`chaos_naf.runs.cache.cached_relearn` caches the stages in one ``.npz`` file.
 """
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import time
-from pathlib import Path
 from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
 
-from .cache import cache_key, write_npz_atomically
-from .controller import Controller
-from .improvement import remove_bias
-from .network import NAFEnsemble
-from .region import BoxRegion
-from .systems import GumowskiMira
-from .task import make_task
-from .trainer import TrainingResult, train
+from ..paper.algorithm import TrainingResult, torch_threads_for
+from ..paper.controller import Controller
+from ..paper.network import NAFEnsemble
+from ..paper.region import BoxRegion
+from ..paper.systems import GumowskiMira
+from ..paper.task import make_task
+from ..paper.validation import check_integer
+from .bias_removal import BiasRemovalResult, remove_bias
+from .methods import train
 
-__all__ = ["RelearningStage", "relearn"]
+__all__ = ["RelearningStage", "RelearningPlan", "relearning_plan", "relearn", "relearn_arrays",
+           "stages_from_arrays"]
 
 
 class RelearningStage(NamedTuple):
@@ -64,24 +62,27 @@ def _controllers(params: Sequence[np.ndarray], bias: np.ndarray | None, mu_scale
             for i in range(n_learners)]
 
 
-def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, behaviours: int, *,
-            seed_offset: int, cache_dir: str | os.PathLike | None = "_cache",
-            progress: bool = False) -> list[RelearningStage]:
-    """Stages 0..``behaviours`` of fine-tuning learners ``rows`` of ``result`` on ``system``.
+class RelearningPlan(NamedTuple):
+    """What :func:`relearn` will compute: the config of every stage, the seeds, the starting weights."""
 
-    Every stage uses the config of ``result`` with the new plant's b and eta (so its region is
-    re-estimated from the new plant) and neither retraining nor restarts from fresh seeds; the
-    learners' seeds are ``seed + seed_offset``, fresh streams for starts, exploration and replay. Stage 0 is the
-    trained network on the re-estimated D (for ``bias-removal``: with its probe and bias removal
-    re-run on the new plant); stage m fine-tunes for m behaviours (for ``bias-removal``: then
-    probes and removes the bias again). ``cache_dir=None`` computes without caching.
-    """
+    config: object
+    seeds: list
+    initial: list
+    behaviours: int
+
+    def digest(self) -> str:
+        """A hash of the starting weights (with the config and seeds, what determines the stages)."""
+        return _digest_params(self.initial)
+
+
+def relearning_plan(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, behaviours: int, *,
+                    seed_offset: int) -> RelearningPlan:
+    """Check the arguments of :func:`relearn` and say what it computes (see there)."""
     rows = [int(i) for i in rows]
     n_learners = result.network.n_learners
     if not rows or len(set(rows)) != len(rows) or not all(0 <= i < n_learners for i in rows):
         raise ValueError(f"rows must be distinct learner indices in 0..{n_learners - 1}; got {rows}")
-    if not isinstance(behaviours, (int, np.integer)) or isinstance(behaviours, bool) or behaviours < 1:
-        raise ValueError(f"behaviours must be a positive integer; got {behaviours!r}")
+    behaviours = check_integer("behaviours", behaviours, 1)
     if not isinstance(system, GumowskiMira):
         raise ValueError(f"relearn needs a GumowskiMira plant (its b and eta go into the config); "
                          f"got {type(system).__name__}")
@@ -91,31 +92,38 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
     config = result.config.replace(b=system.b, eta=system.eta, retrain_attempts=0, restart_checks=())
     seeds = [int(result.trained_seeds[i]) + int(seed_offset) for i in rows]
     initial = [p.detach()[rows].clone() for p in result.network.params]
-    key_text = json.dumps({"training": cache_key(config.replace(behaviours=int(behaviours)), seeds),
-                           "initial": _digest_params(initial), "stages": int(behaviours),
-                           "module": hashlib.sha256(Path(__file__).read_bytes()).hexdigest()}, sort_keys=True)
-    path = None
-    if cache_dir is not None:
-        path = Path(cache_dir) / f"relearn-{hashlib.sha256(key_text.encode()).hexdigest()[:24]}.npz"
-        if path.exists():
-            return _load(path, config.mu_scale)
+    return RelearningPlan(config, seeds, initial, behaviours)
+
+
+def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, behaviours: int, *,
+            seed_offset: int, progress: bool = False) -> list[RelearningStage]:
+    """Stages 0..``behaviours`` of fine-tuning learners ``rows`` of ``result`` on ``system``.
+
+    Every stage uses the config of ``result`` with the new plant's b and eta (so its region is
+    re-estimated from the new plant) and neither retraining nor restarts from fresh seeds; the
+    learners' seeds are ``seed + seed_offset``, fresh streams for starts, exploration and replay. Stage 0 is the
+    trained network on the re-estimated D (for ``bias-removal``: with its probe and bias removal
+    re-run on the new plant); stage m fine-tunes for m behaviours (for ``bias-removal``: then
+    probes and removes the bias again). ``chaos_naf.runs.cache.cached_relearn`` caches the stages.
+    """
+    plan = relearning_plan(result, rows, system, behaviours, seed_offset=seed_offset)
+    return stages_from_arrays(relearn_arrays(plan, progress), plan.config.mu_scale)
+
+
+def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
+    """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads."""
+    config, seeds, initial = plan.config, plan.seeds, plan.initial
     task = make_task(config)
     arrays: dict = {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as train() does: tiny tensors, extra threads only contend (stage 0's probes)
-    try:
+    with torch_threads_for(config):  # stage 0's probes run outside train()
         started = time.perf_counter()
         stage0 = _untrained_stage(config, seeds, task, initial, progress)
         _store(arrays, 0, stage0, time.perf_counter() - started, task.region)
-        for m in range(1, int(behaviours) + 1):
+        for m in range(1, plan.behaviours + 1):
             started = time.perf_counter()
             tuned = train(config.replace(behaviours=m), seeds, task=task, progress=progress, initial_params=initial)
             _store(arrays, m, tuned, time.perf_counter() - started, task.region)
-    finally:
-        torch.set_num_threads(threads)
-    if path is not None:
-        write_npz_atomically(arrays, path)
-    return _stages(arrays, config.mu_scale)
+    return arrays
 
 
 def _untrained_stage(config, seeds, task, initial, progress) -> TrainingResult:
@@ -123,7 +131,8 @@ def _untrained_stage(config, seeds, task, initial, progress) -> TrainingResult:
     network = NAFEnsemble([np.random.default_rng(0) for _ in seeds], task.system.state_dim, task.system.input_dim,
                           config.hidden, config.mu_scale, config.device)
     network.load_learner_params(initial)
-    stage = TrainingResult(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
+    kind = BiasRemovalResult if config.method == "bias-removal" else TrainingResult
+    stage = kind(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
     if config.method == "bias-removal":
         remove_bias(stage, progress)
     return stage
@@ -138,7 +147,7 @@ def _store(arrays: dict, m: int, stage: TrainingResult, seconds: float, region: 
     arrays[f"{m}/meta"] = np.array(json.dumps({"wall_time_s": seconds, "region": region.to_dict()}))
 
 
-def _stages(arrays, mu_scale: float) -> list[RelearningStage]:
+def stages_from_arrays(arrays, mu_scale: float) -> list[RelearningStage]:
     stages, m = [], 0
     while f"{m}/meta" in arrays:
         meta = json.loads(str(arrays[f"{m}/meta"]))
@@ -152,9 +161,3 @@ def _stages(arrays, mu_scale: float) -> list[RelearningStage]:
                                       meta["wall_time_s"]))
         m += 1
     return stages
-
-
-def _load(path: Path, mu_scale: float) -> list[RelearningStage]:
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {key: data[key] for key in data.files}
-    return _stages(arrays, mu_scale)

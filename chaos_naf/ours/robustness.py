@@ -1,6 +1,6 @@
 """Ours, not the paper's: closed loops on a perturbed plant, to see how each controller degrades.
 
-Three perturbations of the loop of :func:`~chaos_naf.baselines.closed_loop`:
+Three perturbations of the loop of :func:`~chaos_naf.paper.evaluation.closed_loop`:
 
 * *parameter drift* — the plant's ``b`` and ``eta`` moved by a relative amount while the
   controller keeps what it was built for (:func:`drifted_map`);
@@ -10,37 +10,26 @@ Three perturbations of the loop of :func:`~chaos_naf.baselines.closed_loop`:
 * *input saturation* — the plant receives ``clip(u_k, -u_max, u_max)`` (:class:`SaturatedInput`).
 
 The wrappers are controllers themselves (states (N, n) → inputs (N, m)), so they compose with
-:class:`~chaos_naf.baselines.ControllerBank` and :func:`~chaos_naf.baselines.closed_loop`;
+:class:`~chaos_naf.ours.bank.ControllerBank` and :func:`~chaos_naf.paper.evaluation.closed_loop`;
 :func:`perturbed_closed_loop` applies them and runs the loop.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .baselines import _inputs, _is_stateful, _positive, closed_loop
-from .systems import GumowskiMira
+from ..paper.evaluation import SelectableControlLaw, as_input_columns, closed_loop, inputs_of
+from ..paper.systems import GumowskiMira
+from ..paper.validation import check_number, check_positive
 
 __all__ = ["drifted_map", "NoisyObservation", "SaturatedInput", "perturbed_closed_loop"]
 
 
 def _relative_change(name: str, value) -> float:
-    try:
-        change = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number (a relative change, 0.05 for +5 %); got {value!r}") from None
-    if not (np.isfinite(change) and change > -1):
-        raise ValueError(f"{name} must be a finite relative change above -1 (-100 %); got {value!r}")
-    return change
+    return check_number(f"{name} (a relative change, 0.05 for +5 %)", value, low=-1, low_open=True)
 
 
 def _noise_level(name: str, value) -> float:
-    try:
-        sigma = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number >= 0; got {value!r}") from None
-    if not (np.isfinite(sigma) and sigma >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0; got {value!r}")
-    return sigma
+    return check_number(name, value, low=0)
 
 
 def drifted_map(system: GumowskiMira, b_change: float = 0.0, eta_change: float = 0.0) -> GumowskiMira:
@@ -73,13 +62,13 @@ class NoisyObservation:
         self.state_dim, self.input_dim = int(controller.state_dim), int(controller.input_dim)
 
     def reset(self, x0) -> None:
-        if _is_stateful(self.controller):
+        if self.controller.stateful:
             self.controller.reset(np.asarray(x0, dtype=float))
 
     def __call__(self, x) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         observed = x + self.sigma * self.rng.standard_normal(x.shape)
-        return _inputs(self.controller, observed, self.input_dim)
+        return inputs_of(self.controller, observed)
 
 
 class SaturatedInput:
@@ -89,30 +78,30 @@ class SaturatedInput:
     hold settled starts); stateful controllers are reset through :meth:`reset`."""
 
     def __init__(self, controller, u_max: float):
-        self.controller, self.u_max = controller, _positive("u_max", u_max)
+        self.controller, self.u_max = controller, check_positive("u_max", u_max)
         self.state_dim, self.input_dim = int(controller.state_dim), int(controller.input_dim)
-        self.stateful = _is_stateful(controller)
+        self.stateful = controller.stateful
 
     def reset(self, x0) -> None:
         if self.stateful:
             self.controller.reset(x0)
 
     def __call__(self, x) -> np.ndarray:
-        return np.clip(_inputs(self.controller, np.asarray(x, dtype=float), self.input_dim),
+        return np.clip(inputs_of(self.controller, np.asarray(x, dtype=float)),
                        -self.u_max, self.u_max)
 
     def select(self, rows, n_rows: int):
         """The saturated inputs of a subset of the rows (see :meth:`ControllerBank.select`)."""
-        if not hasattr(self.controller, "select"):
+        if not isinstance(self.controller, SelectableControlLaw):
             return self
         inner = self.controller.select(rows, n_rows)
-        return lambda x: np.clip(_inputs(inner, x, self.input_dim), -self.u_max, self.u_max)
+        return lambda x: np.clip(as_input_columns(inner(x), len(x), self.input_dim), -self.u_max, self.u_max)
 
 
 def perturbed_closed_loop(system, controller, starts, steps: int, *, target, noise_sigma: float = 0.0,
                           rng: np.random.Generator | None = None, u_max: float | None = None,
                           **closed_loop_options) -> dict:
-    """:func:`~chaos_naf.baselines.closed_loop` of ``controller`` on ``system`` (pass a
+    """:func:`~chaos_naf.paper.evaluation.closed_loop` of ``controller`` on ``system`` (pass a
     :func:`drifted_map` for drift) with observation noise of standard deviation ``noise_sigma``
     (drawn from ``rng``, required when ``noise_sigma > 0``) and inputs saturated at ``u_max``
     (None: no saturation). With ``noise_sigma = 0`` and ``u_max = None`` it is ``closed_loop``

@@ -10,7 +10,10 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["mean_confidence_interval", "legend", "plot_attractor", "plot_region",
+from ..paper.evaluation import grid_over_region
+from .outcomes import mean_confidence_interval
+
+__all__ = ["legend", "plot_attractor", "plot_region",
            "plot_learning_curve", "plot_time_response", "plot_control_map", "ATTRACTOR_GREY",
            "KEPT_ORANGE"]
 
@@ -39,54 +42,6 @@ def legend(ax, marker_size: float = 20.0, **options):
         if isinstance(handle, PathCollection):
             handle.set_sizes([marker_size])
     return result
-
-
-def share_confidence_interval(flags, confidence: float = 0.99) -> tuple[float, float, float]:
-    """Share of True in ``flags`` with its Wilson score interval (two-sided, ``confidence``).
-
-    Returns ``(share, low, high)``. Unlike a t-interval on 0/1 values, the interval stays inside
-    [0, 1] and does not collapse to a point when every flag is equal (20 of 20 successes give
-    [0.77, 1] at 99 %, not [1, 1]).
-    """
-    from scipy import stats
-
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1); got {confidence!r}")
-    flags = np.asarray(flags, dtype=bool).ravel()
-    n = flags.size
-    if n == 0:
-        raise ValueError("a share needs at least one flag")
-    share = flags.mean()
-    z = stats.norm.ppf(0.5 + confidence / 2.0)
-    center = (share + z * z / (2 * n)) / (1 + z * z / n)
-    half = z / (1 + z * z / n) * np.sqrt(share * (1 - share) / n + z * z / (4 * n * n))
-    return float(share), float(max(center - half, 0.0)), float(min(center + half, 1.0))
-
-
-def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
-    """Mean and two-sided Student-t confidence interval of ``values`` along ``axis``, ignoring NaN.
-
-    Returns ``(mean, low, high)``, arrays with ``axis`` removed. With ``n`` finite values the
-    half-width is ``t_{(1+c)/2, n-1} · s / sqrt(n)`` (``s`` the sample standard deviation with
-    ``ddof = 1``): the band of Fig. 6 ("the 99% confidence interval" over 100 learners). Where fewer
-    than two values are finite the interval is NaN (and the mean too where none is).
-    """
-    from scipy import stats
-
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1); got {confidence!r}")
-    values = np.asarray(values, dtype=float)
-    finite = np.isfinite(values)
-    n = finite.sum(axis=axis)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        total = np.where(finite, values, 0.0).sum(axis=axis)
-        mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
-        deviation = np.where(finite, values - np.expand_dims(mean, axis), 0.0)
-        variance = np.where(n > 1, (deviation ** 2).sum(axis=axis) / np.maximum(n - 1, 1), np.nan)
-        sem = np.sqrt(variance / np.maximum(n, 1))
-        t = stats.t.ppf(0.5 + confidence / 2.0, np.where(n > 1, n - 1, 1))
-        half = np.where(n > 1, t * sem, np.nan)
-    return mean, mean - half, mean + half
 
 
 def plot_region(region, ax=None, *, transformed: bool = False, label: str | None = "region $D$",
@@ -244,7 +199,6 @@ def plot_control_map(controller_or_function, region, points: int = 101, mark=Non
     (A Controller *called* on states applies phi itself; here the grid is already in D'.) ``mark`` (transformed coordinates, e.g. the converged state of Fig. 7) gets a cross.
     The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). Returns the Figure.
     """
-    from chaos_naf.evaluate import grid_over_region
 
     fig, ax = _new_axes(ax, figsize=(5.2, 4.3))
     grid = grid_over_region(region, points)

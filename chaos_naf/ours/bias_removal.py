@@ -23,16 +23,21 @@ The fix uses only black-box runs of the plant:
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from .evaluate import rollout
+from ..paper.algorithm import LearnerStreams, TrainingResult, greedy_metrics, torch_threads_for, train, value_extremes
+from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
+from ..paper.task import make_task
+from .restarts import CaptureCheckRestarts
 
 __all__ = ["ProbeResult", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
-           "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE"]
+           "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE", "BiasRemovalResult",
+           "biased_act", "train_bias_removal"]
 
 #: A retrained learner's seed is ``seed + RETRAIN_SEED_STRIDE * attempt``.
 RETRAIN_SEED_STRIDE = 1_000_003
@@ -40,6 +45,57 @@ RETRAIN_SEED_STRIDE = 1_000_003
 
 #: The self-check's limit on the steady input: the goal's |u| < 1e-3, with no knowledge of the map.
 SELF_CHECK_MAX_INPUT = 1e-3
+
+
+@dataclass
+class BiasRemovalResult(TrainingResult):
+    """A :class:`~chaos_naf.paper.algorithm.TrainingResult` of the ``bias-removal`` method, with
+    what the method adds per learner (arrays (E,) unless said)."""
+
+    restarts: np.ndarray | None = None                #: restarts within the last training
+    fixed_point_estimates: np.ndarray | None = None   #: (E, n) closed-loop estimates (NaN: probes failed)
+    self_check_passed: np.ndarray | None = None       #: the truth-free self-check
+    attempts: np.ndarray | None = None                #: trainings per learner (1 + retrainings)
+    #: capture fraction of the bias-removed controller before any retraining
+    first_attempt_capture: np.ndarray | None = None
+    #: capture fraction of the learned policy mu(s) itself (no bias removed) after the first training,
+    #: from the ``final_eval_starts`` starts: what NAF learning alone achieved
+    first_attempt_policy_capture: np.ndarray | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        E = len(self.seeds)
+        if self.attempts is None:
+            self.attempts = np.ones(E, dtype=np.int64)
+        if self.restarts is None:
+            self.restarts = np.zeros(E, dtype=np.int64)
+
+    @classmethod
+    def from_stage(cls, stage: TrainingResult, **values) -> "BiasRemovalResult":
+        """The first stage's result (Algorithm 1 with the method's settings) as this class."""
+        base = {f.name: getattr(stage, f.name) for f in fields(TrainingResult)}
+        base["final"] = dict(stage.final)
+        return cls(**{**base, **values})
+
+    def learner_record(self, i: int) -> dict:
+        record = super().learner_record(i)
+        record.update(attempts=int(self.attempts[i]), restarts=int(self.restarts[i]))
+        if self.self_check_passed is not None:
+            record["self_check_passed"] = bool(self.self_check_passed[i])
+        if self.fixed_point_estimates is not None:
+            record["fixed_point_estimate"] = np.asarray(self.fixed_point_estimates[i], dtype=float).tolist()
+        if self.first_attempt_policy_capture is not None:
+            record["first_training_policy_capture"] = float(self.first_attempt_policy_capture[i])
+            record["first_training_controller_capture"] = float(self.first_attempt_capture[i])
+        return record
+
+
+def biased_act(network, bias: np.ndarray):
+    """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n)."""
+    def act(s):
+        mu = network.act(s)
+        return mu - (bias if mu.ndim == 2 else bias[:, None, :])
+    return act
 
 
 class ProbeResult(NamedTuple):
@@ -56,18 +112,18 @@ def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, st
     (E, J, m)) from the states ``start`` (E, n); a run has settled when its last step moved less
     than ``tolerance`` (infinity norm) and it ended inside D. The recorded input is the one the
     plant received, so each settled pair satisfies ``F(x*, u*) = x*``."""
-    system, region, reward, _ = task
+    system, region, _, _ = task
     E, J, _ = shift.shape
-
-    def policy(s):
-        return network.act(s) - shift
-
-    x0 = np.broadcast_to(start[:, None, :], (E, J, system.state_dim))
-    before = rollout(system, region, reward, policy, x0, steps - 1)
-    after = rollout(system, region, reward, policy, before.final_state, 1)
-    moved = np.abs(after.final_state - before.final_state).max(axis=-1)
-    settled = (moved < tolerance) & region.contains(after.final_state)
-    return ProbeResult(after.final_state, after.final_input, settled)
+    n, m = system.state_dim, system.input_dim
+    policy = GreedyPolicy(lambda s: network.act(s) - shift, region, E, m)
+    x = np.broadcast_to(start[:, None, :], (E, J, n)).reshape(E * J, n)
+    if steps > 1:
+        x = closed_loop(system, policy, x, steps - 1).final_state
+    after = closed_loop(system, policy, x, 1)
+    moved = np.abs(after.final_state - x).max(axis=-1).reshape(E, J)
+    final_state = after.final_state.reshape(E, J, n)
+    settled = (moved < tolerance) & region.contains(final_state)
+    return ProbeResult(final_state, after.final_input.reshape(E, J, m), settled)
 
 
 def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarray | None:
@@ -154,45 +210,48 @@ def remove_bias(result, progress: bool = True) -> None:
 
 
 def _greedy_with_bias(result) -> dict:
-    """The final greedy metrics of :func:`~chaos_naf.trainer.train` for the bias-removed policy."""
-    from .trainer import LearnerStreams, _Learners
-
+    """The final greedy metrics of Algorithm 1's training for the bias-removed policy."""
+    config, task = result.config, result.task
     streams = [LearnerStreams(seed) for seed in result.trained_seeds]
-    learners = _Learners.__new__(_Learners)
-    learners.config, learners.task, learners.streams = result.config, result.task, streams
-    learners.network = _BiasedPolicy(result.network, result.bias)
-    return learners.greedy_metrics(result.config.final_eval_starts, [s.eval for s in streams], with_paper_start=True)
-
-
-class _BiasedPolicy:
-    """A network whose ``act`` subtracts a per-learner bias; everything else is the network's."""
-
-    def __init__(self, network, bias):
-        self._network, self._bias = network, bias
-
-    def act(self, s):
-        mu = self._network.act(s)
-        return mu - (self._bias if mu.ndim == 2 else self._bias[:, None, :])
-
-    def __getattr__(self, name):
-        return getattr(self._network, name)
+    metrics = greedy_metrics(config, task, biased_act(result.network, result.bias), [s.eval for s in streams],
+                             config.final_eval_starts, with_reference_start=True)
+    metrics.update(value_extremes(result.network, task.region, config.eval_grid))
+    return metrics
 
 
 def self_check(result) -> np.ndarray:
     """Truth-free check per learner (E,): in ``config.self_check_runs`` greedy runs of the
     bias-removed controller from random starts on the attractor, does every run end in D with
     ``|u| < SELF_CHECK_MAX_INPUT``? Uses the learner's own ``check`` stream, so it does not depend on E."""
-    from .evaluate import random_starts
-    from .trainer import LearnerStreams
-
-    config, (system, region, reward, _) = result.config, result.task
+    config, (system, region, _, _) = result.config, result.task
     streams = [LearnerStreams(seed) for seed in result.trained_seeds]
+    E, n = len(streams), system.state_dim
     starts = random_starts(system, [s.check for s in streams], config.self_check_runs, config.init_low,
                            config.init_high, config.start_burn_in)
-    policy = _BiasedPolicy(result.network, result.bias)
-    run = rollout(system, region, reward, policy.act, starts, config.steps_per_behaviour)
-    held = region.contains(run.final_state) & (np.abs(run.final_input).max(axis=-1) < SELF_CHECK_MAX_INPUT)
-    return held.all(axis=1)
+    policy = GreedyPolicy(biased_act(result.network, result.bias), region, E, system.input_dim)
+    run = closed_loop(system, policy, starts.reshape(-1, n), config.steps_per_behaviour)
+    held = region.contains(run.final_state) & (run.final_abs_u < SELF_CHECK_MAX_INPUT)
+    return held.reshape(E, -1).all(axis=1)
+
+
+def train_bias_removal(config, seeds, *, task=None, progress: bool = True, initial_params=None,
+                       hooks=()) -> BiasRemovalResult:
+    """The ``bias-removal`` method: Algorithm 1 with the method's settings and
+    :class:`~chaos_naf.ours.restarts.CaptureCheckRestarts`, then :func:`retrain_failures` (the probe,
+    the bias removal, the self-check and the retraining of learners that fail it)."""
+    with torch_threads_for(config):
+        task = task if task is not None else make_task(config)
+        result = _first_stage(config, seeds, task, progress, initial_params, hooks)
+        retrain_failures(result, lambda retry_seeds: _first_stage(config, retry_seeds, task, progress, None, hooks),
+                         progress)
+    return result
+
+
+def _first_stage(config, seeds, task, progress, initial_params, hooks) -> BiasRemovalResult:
+    restarts = CaptureCheckRestarts(config.restart_checks, config.behaviours)
+    stage = train(config, seeds, task=task, progress=progress, initial_params=initial_params,
+                  hooks=[restarts, *hooks])
+    return BiasRemovalResult.from_stage(stage, restarts=restarts.counts)
 
 
 def retrain_failures(result, train_again, progress: bool = True) -> None:

@@ -5,7 +5,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .config import Config
+from .config import AlgorithmConfig
 from .region import BoxRegion, RegionEstimate, estimate_fixed_points
 from .reward import QuadraticReward
 from .systems import ControlledMap, GumowskiMira
@@ -22,7 +22,7 @@ class Task(NamedTuple):
     estimate: RegionEstimate | None
 
 
-def make_task(config: Config, system: ControlledMap | None = None, region: BoxRegion | None = None) -> Task:
+def make_task(config: AlgorithmConfig, system: ControlledMap | None = None, region: BoxRegion | None = None) -> Task:
     """Build the task: the Gumowski–Mira map with the config's b and eta (unless ``system`` is
     given), the region D around the estimated fixed point (unless ``region`` is given; Sec. II),
     and the reward of Eq. (6) with ``M1 = m1 I``, ``M2 = m2 I``."""

@@ -1,9 +1,9 @@
 """The runs the book shows, defined once so that every chapter reads the same cached results."""
 from __future__ import annotations
 
+from ..ours.methods import Config
+from ..paper.algorithm import TrainingResult
 from .cache import cached_train
-from .config import Config
-from .trainer import TrainingResult
 
 __all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run"]
 
@@ -22,9 +22,11 @@ def improved_config() -> Config:
     return Config.for_method("bias-removal")
 
 
-def paper_run(cache_dir="_cache", progress: bool = True) -> TrainingResult:
+def paper_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
+    """The paper's method for the 100 book learners (no progress output: the book's pages stay clean)."""
     return cached_train(paper_config(), BOOK_SEEDS, cache_dir, progress)
 
 
-def improved_run(cache_dir="_cache", progress: bool = True) -> TrainingResult:
+def improved_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
+    """Our ``bias-removal`` method for the 100 book learners."""
     return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress)

@@ -12,12 +12,32 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
-__all__ = ["NAFOutput", "NAFEnsemble", "tril_size"]
+__all__ = ["NAFOutput", "NAFEnsemble", "tril_size", "numpy_policy"]
 
 
 def tril_size(m: int) -> int:
     """Number of entries of an m × m lower-triangular matrix."""
     return m * (m + 1) // 2
+
+
+def numpy_policy(layers: Sequence[tuple[np.ndarray, np.ndarray]], s: np.ndarray, mu_scale: float, input_dim: int,
+                 tanh_dtype=np.float32) -> np.ndarray:
+    """The policy head ``mu(s) = mu_scale · tanh(·)`` of Fig. 3 in numpy: the one numpy forward pass
+    of the package (the learners' :meth:`NAFEnsemble.act`, a trained controller and a bank of them).
+
+    ``layers`` are pairs ``(W, b)`` that broadcast with ``s`` in ``np.matmul(h, W) + b`` (stacked
+    per learner (E, in, out) and (E, 1, out), or one learner's (in, out) and (out,)); ``s`` is
+    float32. ReLU follows every layer but the last. ``tanh_dtype`` is the precision of the tanh:
+    float32 in training (the network's own precision), float64 in a controller file's policy.
+    Returns float64 inputs of shape (..., input_dim).
+    """
+    h = s
+    last = len(layers) - 1
+    for layer, (W, b) in enumerate(layers):
+        h = np.matmul(h, W) + b
+        if layer < last:
+            np.maximum(h, 0.0, out=h)
+    return (mu_scale * np.tanh(h[..., 1:1 + input_dim].astype(tanh_dtype))).astype(np.float64)
 
 
 class NAFOutput(NamedTuple):
@@ -126,12 +146,7 @@ class NAFEnsemble:
                 mu = self.mu_scale * np.tanh(out[..., 1:1 + self.input_dim].cpu().numpy().astype(np.float64))
             return mu[:, 0] if single else mu
         views = self._numpy_weights()
-        n_layers = len(views) // 2
-        for layer in range(n_layers):
-            h = np.matmul(h, views[2 * layer]) + views[2 * layer + 1]
-            if layer < n_layers - 1:
-                np.maximum(h, 0.0, out=h)
-        mu = (self.mu_scale * np.tanh(h[..., 1:1 + self.input_dim])).astype(np.float64)
+        mu = numpy_policy(list(zip(views[0::2], views[1::2])), h, self.mu_scale, self.input_dim)
         return mu[:, 0] if single else mu
 
     def _numpy_weights(self) -> list[np.ndarray]:

@@ -11,27 +11,22 @@ A bad flag or value exits with status 2 and one line ``chaos-naf: error: ...`` o
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .config import METHOD_SETTINGS, METHODS, Config
+from ..ours.methods import METHOD_SETTINGS, METHODS, Config
+from ..paper.files import dumps_json
+from .run_folder import RunFolderError, aggregate, check_out_dir, read_summary, write_run
 
 __all__ = ["main", "build_parser"]
 
 PROG = "chaos-naf"
-
-#: Final metrics of each learner that summary.json aggregates (mean and 99% t-interval).
-FINAL_METRICS = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point",
-                 "final_distance_to_estimate", "steady_abs_u", "max_value", "max_P")
 
 
 _UNSET = object()  # a flag that was not given
@@ -125,7 +120,7 @@ def _add_region_options(parser: argparse.ArgumentParser, seed_flag: str) -> None
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Model-free control of chaos with continuous deep Q-learning "
                                             "(Ikemoto & Ushio): region estimation, training, evaluation.")
-    from . import __version__
+    from .. import __version__
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
 
@@ -135,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_region_options(estimate, "--seed")
     estimate.add_argument("--json", action="store_true", help="print one JSON object")
 
-    method_lines = "\n".join(f"  {name:<14}{text}" for name, text in METHODS.items())
+    method_lines = "\n".join(f"  {name:<14}{method.description}" for name, method in METHODS.items())
     implied = "\n".join(f"  {name:<14}" + ", ".join(f"{k}={v}" for k, v in values.items())
                         for name, values in METHOD_SETTINGS.items() if values)
     train = commands.add_parser(
@@ -213,77 +208,10 @@ def _config_from(args, **fixed) -> Config:
         raise CliError(f"invalid configuration: {error}") from None
 
 
-def _dumps(data, **kwargs) -> str:
-    from .controller import to_jsonable
-
-    return json.dumps(to_jsonable(data), allow_nan=False, **kwargs)
-
-
-def _ci99(values) -> tuple[float, list | None, int]:
-    """NaN-aware mean and 99% t-interval of ``values``: (mean, [low, high] or None, count)."""
-    from scipy import stats
-
-    values = np.asarray(values, dtype=float)
-    finite = values[np.isfinite(values)]
-    n = len(finite)
-    if n == 0:
-        return float("nan"), None, 0
-    mean = float(finite.mean())
-    if n < 2:
-        return mean, None, n
-    half = float(stats.t.ppf(0.995, n - 1) * finite.std(ddof=1) / math.sqrt(n))
-    return mean, [mean - half, mean + half], n
-
-
-def _aggregate(rows: list[dict], keys) -> tuple[dict, dict, dict]:
-    mean, ci, count = {}, {}, {}
-    for key in keys:
-        values = [row.get(key) for row in rows]
-        values = [np.nan if v is None else v for v in values]
-        mean[key], ci[key], count[key] = _ci99(values)
-    return mean, ci, count
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _check_out_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {str(out)!r} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise CliError(f"--out {str(out)!r} exists and is not empty; pass --overwrite to replace it")
-    parent = out.resolve().parent
-    probe = parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise CliError(f"--out {str(out)!r}: cannot create it ({str(probe)!r} is not a folder)")
-    if not os.access(probe, os.W_OK):
-        raise CliError(f"--out {str(out)!r}: cannot create it (no write permission in {str(probe)!r})")
-
-
-def _publish(temporary: Path, out: Path) -> None:
-    """Move the finished ``temporary`` folder to ``out`` (replacing an existing one)."""
-    if out.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.rename(out, trash / out.name)
-        try:
-            os.rename(temporary, out)
-        except BaseException:
-            os.rename(trash / out.name, out)
-            raise
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.rename(temporary, out)
-
-
 # ---------------------------------------------------------------------------------------- commands
 def _cmd_estimate(args) -> int:
-    from .region import BoxRegion, estimate_fixed_points
-    from .systems import GumowskiMira
+    from ..paper.region import BoxRegion, estimate_fixed_points
+    from ..paper.systems import GumowskiMira
 
     config = _config_from(args)
     started = time.perf_counter()
@@ -309,7 +237,7 @@ def _cmd_estimate(args) -> int:
         "wall_time_s": wall,
     }
     if args.json:
-        print(_dumps(data))
+        print(dumps_json(data))
         return 0
     x, y = data["fixed_point"]
     print(f"estimated fixed point x_hat_f = [{x:.4f}, {y:.4f}]   (paper: [0.994, 0.001])")
@@ -323,104 +251,24 @@ def _cmd_estimate(args) -> int:
     return 0
 
 
-def _learner_rows(result, controllers: list[str]) -> list[dict]:
-    rows = []
-    final, history = result.final, result.history
-    for i, seed in enumerate(result.seeds):
-        row = {"index": i, "seed": int(seed), "controller": controllers[i]}
-        for key in FINAL_METRICS:
-            row[key] = float(np.asarray(final[key])[i]) if key in final else None
-        for key in ("paper_start_final_state", "paper_start_final_input"):
-            if key in final:
-                row[key] = np.asarray(final[key])[i].tolist()
-        row["learning_curve"] = np.asarray(history["learning_curve"])[:, i].tolist()
-        if result.bias is not None:
-            row["bias"] = np.asarray(result.bias[i]).tolist()
-        if result.fixed_point_estimates is not None:
-            row["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i]).tolist()
-        if result.self_check_passed is not None:
-            row["self_check_passed"] = bool(result.self_check_passed[i])
-        if result.first_attempt_policy_capture is not None:
-            row["first_training_policy_capture"] = float(result.first_attempt_policy_capture[i])
-            row["first_training_controller_capture"] = float(result.first_attempt_capture[i])
-        row["attempts"] = int(result.attempts[i])
-        row["restarts"] = int(result.restarts[i])
-        row["trained_seed"] = int(result.trained_seeds[i])
-        rows.append(row)
-    return rows
-
-
 def _cmd_train(args) -> int:
-    from . import __version__
-
     out: Path = args.out
     config = _config_from(args, behaviours=args.episodes, method=args.method)
-    episodes = config.behaviours
     if config.device != "cpu":
         import torch
-        try:
-            device = torch.device(config.device)
-        except RuntimeError:
-            raise CliError(f"--device {config.device!r} is not a torch device; use cpu or cuda") from None
+        device = torch.device(config.device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise CliError(f"--device {config.device!r}: torch sees no CUDA GPU here; use cpu")
         if device.type not in ("cuda", "cpu"):
             raise CliError(f"--device {config.device!r} is not supported; use cpu or cuda")
-    _check_out_dir(out, args.overwrite)
+    check_out_dir(out, args.overwrite)
     seeds = list(range(args.seed, args.seed + args.learners))
 
-    from .controller import Controller
-    from .trainer import train
+    from ..ours.methods import train
 
     result = train(config, seeds, progress=not args.quiet)  # train() runs torch on one CPU thread
-
-    out.resolve().parent.mkdir(parents=True, exist_ok=True)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
-    try:
-        os.chmod(temporary, 0o777 & ~_umask())  # mkdtemp makes 0700; give DIR the usual permissions
-        (temporary / "controllers").mkdir()
-        np.savez(temporary / "history.npz", **{k: np.asarray(v) for k, v in result.history.items()})
-        names = []
-        width = max(3, len(str(len(seeds) - 1)))
-        for i in range(len(seeds)):
-            name = f"controllers/learner_{i:0{width}d}.pt"
-            Controller.from_training(result, i).save(temporary / name)
-            names.append(name)
-        rows = _learner_rows(result, names)
-        mean, ci99, count = _aggregate(rows, FINAL_METRICS)
-        curve = np.asarray(result.history["learning_curve"], dtype=float)
-        curve_stats = [_ci99(curve[e]) for e in range(curve.shape[0])]
-        estimate = result.task.estimate
-        summary = {
-            "format": "chaos_naf.training", "format_version": 1,
-            "package_version": __version__,
-            "method": config.method,
-            "fixed_point": list(result.task.region.center),
-            "region": result.task.region.to_dict(),
-            "region_estimate": None if estimate is None else {
-                "n_kept": int(len(estimate.samples)), "n_observed": int(estimate.n_observed),
-                "clusters": [{"mean": m_.tolist(), "size": int(s_)}
-                             for m_, s_ in zip(estimate.cluster_means, estimate.cluster_sizes)]},
-            "system": {"name": result.task.system.name, "parameters": result.task.system.parameters()},
-            "config": config.to_dict(),
-            "seeds": seeds,
-            "n_learners": len(seeds),
-            "episodes": episodes,
-            "wall_time_s": float(result.wall_time_s),
-            "history": "history.npz",
-            "learners": rows,
-            "mean": mean,
-            "ci99": ci99,
-            "n_finite": count,
-            "learning_curve": {"mean": [s[0] for s in curve_stats],
-                               "ci99_low": [None if s[1] is None else s[1][0] for s in curve_stats],
-                               "ci99_high": [None if s[1] is None else s[1][1] for s in curve_stats]},
-        }
-        (temporary / "summary.json").write_text(_dumps(summary, indent=2) + "\n")
-        _publish(temporary, out)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
+    summary = write_run(result, out)
+    mean, ci99 = summary["mean"], summary["ci99"]
     print(f"wrote {out}/summary.json, {out}/history.npz and {len(seeds)} controller(s) in {out}/controllers "
           f"({result.wall_time_s:.1f} s)")
     lo_hi = ci99["capture_fraction"]
@@ -431,66 +279,42 @@ def _cmd_train(args) -> int:
     return 0
 
 
-def _read_summary(folder: Path) -> dict:
-    path = folder / "summary.json"
-    if not folder.is_dir():
-        raise CliError(f"DIR {str(folder)!r} is not a folder (expected one written by 'chaos-naf train')")
-    if not path.is_file():
-        raise CliError(f"{str(path)!r} does not exist (expected a folder written by 'chaos-naf train')")
-    try:
-        summary = json.loads(path.read_text())
-        learners = summary["learners"]
-        if not isinstance(learners, list) or not learners:
-            raise ValueError("no learners")
-        for row in learners:
-            if not isinstance(row.get("controller"), str):
-                raise ValueError("a learner without a controller path")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-        raise CliError(f"{str(path)!r} is not a valid training summary ({error})") from None
-    return summary
-
-
 def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> dict:
-    """Greedy metrics from x0 = [0.2, 1.8] and from ``starts`` (B, n) for one controller."""
-    from .evaluate import closed_loop_metrics, rollout
-    from .trainer import _true_points
+    """Greedy metrics from the system's reference start (x0 = [0.2, 1.8], Fig. 7) and from
+    ``starts`` (B, n) for one controller, through the package's one closed-loop engine."""
+    from ..paper.evaluation import closed_loop, closed_loop_metrics, true_fixed_points_or_none
+    from ..paper.reward import QuadraticReward
 
     region = controller.region
-    true_points = _true_points(system)
-    from .reward import QuadraticReward
-
+    true_points = true_fixed_points_or_none(system)
     config = controller.metadata.get("config") or {}
     reward = QuadraticReward(config.get("m1", Config.m1) * np.eye(system.state_dim),
                              config.get("m2", Config.m2) * np.eye(system.input_dim), config.get("q", Config.q))
-
-    def policy(s):
-        return controller.policy(s)
-
-    random = rollout(system, region, reward, policy, starts[None], steps)
-    metrics = {k: float(v[0]) for k, v in closed_loop_metrics(random, region, true_points).items()}
+    loop = closed_loop(system, controller, starts, steps, region=region, reward=reward)
+    metrics = {k: float(v[0]) for k, v in closed_loop_metrics(loop, region, true_points).items()}
     row = {"capture_fraction": metrics["capture_fraction"], "mean_reward": metrics["mean_reward"],
            "final_distance_to_estimate": metrics["final_distance_to_estimate"],
            "final_distance_to_true_fixed_point": metrics.get("final_distance_to_true_fixed_point"),
            "steady_abs_u": metrics["steady_abs_u"]}
     if system.reference_start is not None:
-        paper = rollout(system, region, reward, policy, system.reference_start[None, None, :], steps)
-        final = paper.final_state[0, 0]
+        paper = closed_loop(system, controller, system.reference_start[None, :], steps)
+        final = paper.final_state[0]
         row["paper_start_final_state"] = final.tolist()
         row["paper_start_inside"] = bool(region.contains(final))
         row["paper_start_distance_to_estimate"] = float(np.linalg.norm(final - controller.fixed_point))
         row["paper_start_distance_to_true_fixed_point"] = (
             None if true_points is None else float(np.linalg.norm(true_points - final, axis=1).min()))
-        row["paper_start_final_abs_u"] = float(np.abs(paper.final_input[0, 0]).max())
+        row["paper_start_final_abs_u"] = float(paper.final_abs_u[0])
     return row
 
 
 def _cmd_evaluate(args) -> int:
-    from .controller import Controller, ControllerFileError
-    from .evaluate import random_starts
-    from .systems import GumowskiMira
+    from ..paper.controller import Controller, ControllerFileError
+    from ..paper.evaluation import random_starts
+    from ..paper.systems import GumowskiMira
 
     folder: Path = args.dir
-    summary = _read_summary(folder)
+    summary = read_summary(folder)
     controllers = []
     for row in summary["learners"]:
         try:
@@ -518,12 +342,12 @@ def _cmd_evaluate(args) -> int:
     keys = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point", "final_distance_to_estimate",
             "steady_abs_u", "paper_start_distance_to_true_fixed_point", "paper_start_distance_to_estimate",
             "paper_start_final_abs_u")
-    mean, ci99, count = _aggregate(rows, keys)
+    mean, ci99, count = aggregate(rows, keys)
     data = {"dir": str(folder), "starts": args.starts, "seed": args.seed, "steps": steps,
             "fixed_point": summary.get("fixed_point"), "learners": rows, "mean": mean, "ci99": ci99,
             "n_finite": count}
     if args.json:
-        print(_dumps(data))
+        print(dumps_json(data))
         return 0
     _print_table(data)
     return 0
@@ -576,7 +400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except SystemExit as stop:  # --help and --version
             return int(stop.code or 0) if not isinstance(stop.code, str) else 2
         return COMMANDS[args.command](args)
-    except CliError as error:
+    except (CliError, RunFolderError) as error:
         message = " ".join(str(error).split())
         print(f"{PROG}: error: {message}", file=sys.stderr)
         return 2

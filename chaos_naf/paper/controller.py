@@ -20,17 +20,16 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from .files import to_jsonable, write_atomically
+from .network import numpy_policy
 from .region import BoxRegion
-from .systems import ControlledMap
 
-__all__ = ["Controller", "ControllerFileError", "simulate", "FORMAT", "FORMAT_VERSION", "to_jsonable"]
+__all__ = ["Controller", "ControllerFileError", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "chaos_naf.controller"
 FORMAT_VERSION = 1
@@ -38,25 +37,6 @@ FORMAT_VERSION = 1
 
 class ControllerFileError(ValueError):
     """A controller file that is missing, unreadable, or not a chaos_naf controller of this version."""
-
-
-def to_jsonable(value):
-    """``value`` with numpy arrays and scalars turned into lists and numbers, and NaN/inf into None
-    (so that ``json.dumps(..., allow_nan=False)`` writes valid JSON)."""
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    return value
 
 
 def _output_input_dim(width: int) -> int:
@@ -75,7 +55,12 @@ class Controller:
     ``params`` are the learner's weights in the order of :attr:`NAFEnsemble.params` without the
     leading learner axis: ``W0 (n, h1), b0 (h1,), W1 (h1, h2), ..., W_last (h, 1 + m + m(m+1)/2),
     b_last``. ``bias`` (shape (m,), default zeros) is subtracted from ``mu``.
+
+    It is a stateless :class:`~chaos_naf.paper.evaluation.ControlLaw`: ``controller(x)`` gives the
+    inputs for states of the map, so :func:`~chaos_naf.paper.evaluation.closed_loop` runs it.
     """
+
+    stateful = False
 
     def __init__(self, params: Sequence[np.ndarray], mu_scale: float, region: BoxRegion,
                  bias: np.ndarray | None = None, metadata: dict | None = None):
@@ -128,12 +113,8 @@ class Controller:
         h = np.asarray(s, dtype=np.float32)
         if h.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (..., {self.state_dim}); got {h.shape}")
-        last = len(self._weights) - 1
-        for layer, (W, b) in enumerate(zip(self._weights, self._biases)):
-            h = h @ W + b
-            if layer < last:
-                np.maximum(h, 0.0, out=h)
-        mu = self.mu_scale * np.tanh(h[..., 1:1 + self.input_dim].astype(np.float64))
+        mu = numpy_policy(list(zip(self._weights, self._biases)), h, self.mu_scale, self.input_dim,
+                          tanh_dtype=np.float64)
         return mu - self.bias
 
     def inputs(self, x) -> np.ndarray:
@@ -145,6 +126,9 @@ class Controller:
         u = self.policy(s)
         u[~inside] = 0.0
         return u
+
+    def reset(self, x0) -> None:
+        """Nothing to forget: the input depends on the current state only."""
 
     def __call__(self, x) -> np.ndarray:
         """Inputs for states ``x`` of shape (N, n) in the map's own coordinates: shape (N,) when
@@ -165,7 +149,7 @@ class Controller:
     @classmethod
     def from_training(cls, result, i: int) -> "Controller":
         """Learner ``i`` of a :class:`~chaos_naf.trainer.TrainingResult` as a controller."""
-        from . import __version__
+        from .. import __version__
 
         n_learners = result.network.n_learners
         if not (isinstance(i, (int, np.integer)) and 0 <= i < n_learners):
@@ -184,20 +168,14 @@ class Controller:
             "seed": int(result.seeds[i]),
             "learner_index": int(i),
             "package_version": __version__,
-            "system": {"name": getattr(system, "name", type(system).__name__), "class": type(system).__name__,
+            "system": {"name": system.name, "class": type(system).__name__,
                        "parameters": system.parameters()},
             "method": config.method,
             "mu_scale": float(config.mu_scale),
             "bias": None if bias is None else bias.tolist(),
         }
-        for key, name in (("trained_seeds", "trained_seed"), ("attempts", "attempts"),
-                          ("self_check_passed", "self_check_passed")):
-            values = getattr(result, key, None)
-            if values is not None:
-                metadata[name] = values[i]
-        if getattr(result, "fixed_point_estimates", None) is not None:
-            metadata["fixed_point_estimate"] = np.asarray(result.fixed_point_estimates[i], dtype=float).tolist()
-        if getattr(result, "final", None):
+        metadata.update(result.learner_record(int(i)))
+        if result.final:
             metadata["final_metrics"] = {k: np.asarray(v)[i] for k, v in result.final.items()}
         return cls(params, config.mu_scale, task.region, bias=bias, metadata=metadata)
 
@@ -220,23 +198,7 @@ class Controller:
         payload = {"format": FORMAT, "format_version": FORMAT_VERSION,
                    "metadata_json": json.dumps(to_jsonable(metadata), allow_nan=False, sort_keys=True),
                    "tensors": tensors}
-        folder = path.parent if str(path.parent) else Path(".")
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        try:
-            with os.fdopen(handle, "wb") as stream:
-                torch.save(payload, stream)
-                stream.flush()
-                os.fsync(stream.fileno())
-            mask = os.umask(0)
-            os.umask(mask)
-            os.chmod(temporary, 0o666 & ~mask)  # mkstemp makes 0600; give the file the usual mode
-            os.replace(temporary, path)
-        except BaseException:
-            try:
-                os.unlink(temporary)
-            except FileNotFoundError:
-                pass
-            raise
+        write_atomically(path, lambda stream: torch.save(payload, stream))
         return path
 
     @classmethod
@@ -292,33 +254,3 @@ class Controller:
             return cls(params, mu_scale, region, bias=tensors["bias"].numpy(), metadata=metadata)
         except (TypeError, ValueError) as error:
             raise ControllerFileError(f"{where} holds inconsistent weights: {error}") from error
-
-
-def simulate(controller: Controller, system: ControlledMap, x0, steps: int):
-    """The closed loop ``x_{k+1} = F(x_k, u_k)``, ``u_k = controller(x_k)`` for ``steps`` steps.
-
-    ``x0`` of shape (n,) gives ``(trajectory (steps+1, n), inputs (steps, m))``; a batch of starts
-    of shape (B, n) gives ``(trajectory (steps+1, B, n), inputs (steps, B, m))``.
-    """
-    steps = int(steps)
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0; got {steps}")
-    x = np.array(x0, dtype=float)
-    single = x.ndim == 1
-    x = x[None, :] if single else x
-    if x.ndim != 2 or x.shape[1] != system.state_dim:
-        raise ValueError(f"x0 must have shape ({system.state_dim},) or (B, {system.state_dim}); got {np.shape(x0)}")
-    if controller.state_dim != system.state_dim or controller.input_dim != system.input_dim:
-        raise ValueError(f"the controller ({controller.state_dim} states, {controller.input_dim} inputs) does not "
-                         f"fit the system ({system.state_dim} states, {system.input_dim} inputs)")
-    trajectory = np.empty((steps + 1, *x.shape))
-    inputs = np.empty((steps, x.shape[0], system.input_dim))
-    trajectory[0] = x
-    for k in range(steps):
-        u = controller.inputs(x)
-        x = system.step(x, u)
-        trajectory[k + 1] = x
-        inputs[k] = u
-    if single:
-        return trajectory[:, 0], inputs[:, 0]
-    return trajectory, inputs

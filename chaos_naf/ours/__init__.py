@@ -1,0 +1,18 @@
+"""Ours, not the paper's: the methods built on Algorithm 1 and what we compare it with.
+
+=====================  ================================================================
+module                 what
+=====================  ================================================================
+``methods``            the method registry (``paper``, ``bias-removal``), :class:`Config`, ``train``
+``restarts``           restart learners that fail a truth-free capture check
+``bias_removal``       closed-loop fixed-point probe, bias removal, self-check, retraining
+``baselines``          OGY and delayed feedback, local models, LQR, delayed-feedback spectra
+``bank``               many controllers side by side as one control law
+``maps``               Hénon, logistic, a plant in the units of D
+``flows``              the Rössler flow through its Poincaré map
+``robustness``         drift, observation noise, input saturation
+``relearning``         learners that keep learning on a changed plant
+=====================  ================================================================
+
+Modules here import :mod:`chaos_naf.paper`, never :mod:`chaos_naf.runs`.
+"""

@@ -1,0 +1,135 @@
+"""The training methods and the configuration a user builds: the registry that maps a method's
+name to what runs.
+
+* ``paper`` — Algorithm 1 as published (:func:`chaos_naf.paper.algorithm.train`);
+* ``bias-removal`` — ours (:func:`chaos_naf.ours.bias_removal.train_bias_removal`).
+
+:class:`Config` is :class:`~chaos_naf.paper.config.AlgorithmConfig` (every setting of Algorithm 1,
+the paper's values as defaults) plus the method and the settings of our additions. :func:`train`
+runs ``config.method``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
+
+from ..paper import algorithm
+from ..paper.algorithm import TrainingResult
+from ..paper.config import AlgorithmConfig
+from ..paper.validation import check_integer
+from .bias_removal import BiasRemovalResult, train_bias_removal
+
+__all__ = ["Config", "Method", "METHODS", "METHOD_SETTINGS", "train"]
+
+
+@dataclass(frozen=True)
+class Config(AlgorithmConfig):
+    """Every setting of a training run: Algorithm 1's (inherited, with their sources) and those of
+    the methods built on it. Each field says where its default comes from."""
+
+    method: str = "paper"
+    """Training method, one of :data:`METHODS` (``paper``: the published Algorithm 1)."""
+    restart_checks: tuple = ()
+    """``bias-removal`` only: after each of these behaviours, a learner whose greedy policy keeps the
+    state in D from fewer than half of its ``eval_starts`` starts is restarted from a fresh seed
+    (:mod:`chaos_naf.ours.restarts`); checks at or after the last behaviour are ignored, since a
+    restarted learner needs behaviours left. The check needs no truth, only the estimated D. Empty
+    restarts nothing; ``bias-removal`` checks after behaviours 6 and 12: a learner stuck with
+    V ~ -q everywhere (leaving D looks as good as staying) rarely recovers, and a fresh learner
+    captures within 6-8 behaviours in about 5 of 6 cases (chapter 5)."""
+    probe_offsets: tuple = (-0.05, 0.05, -0.1, 0.1)
+    """``bias-removal`` only: constant input offsets of the closed-loop fixed-point probe."""
+    probe_spacings: tuple = (0.01, 0.001)
+    """``bias-removal`` only: spacing of the re-probes around the current estimate, one stage each."""
+    self_check_runs: int = 5
+    """``bias-removal`` only: greedy runs from random starts in the self-check. A learner passes
+    when every run ends in D with |u| < 1e-3; it needs no knowledge of the true fixed point."""
+    retrain_attempts: int = 0
+    """``bias-removal`` only: how often a learner that fails its self-check is trained again from a
+    fresh seed (``seed + 1000003 * attempt``); 2 in :data:`METHOD_SETTINGS`."""
+    probe_steps: int = 10000
+    """``bias-removal`` only: steps each probe is allowed to settle."""
+
+    TUPLE_FIELDS = AlgorithmConfig.TUPLE_FIELDS + ("probe_offsets", "probe_spacings", "restart_checks")
+
+    def problems(self) -> list[str]:
+        problems = super().problems()
+
+        def check(function, *args, **kwargs):
+            try:
+                function(*args, **kwargs)
+            except ValueError as error:
+                problems.append(str(error))
+
+        if not isinstance(self.method, str) or self.method not in METHODS:
+            problems.append(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
+        elif self.method == "paper" and self.restart_checks:
+            problems.append(f"restart_checks belong to the bias-removal method; method 'paper' got "
+                            f"{self.restart_checks!r}")
+        check(check_integer, "retrain_attempts", self.retrain_attempts, 0)
+        for name in ("probe_steps", "self_check_runs"):
+            check(check_integer, name, getattr(self, name), 1)
+        if not (isinstance(self.restart_checks, tuple) and all(
+                isinstance(b, int) and not isinstance(b, bool) and b >= 1 for b in self.restart_checks)):
+            problems.append(f"restart_checks must be a tuple of behaviour numbers >= 1; got {self.restart_checks!r}")
+        for name in ("probe_offsets", "probe_spacings"):
+            value = getattr(self, name)
+            if not (isinstance(value, tuple) and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < float("inf") for v in value)):
+                problems.append(f"{name} must be a tuple of finite numbers; got {value!r}")
+        if isinstance(self.probe_spacings, tuple) and any(
+                isinstance(v, (int, float)) and v <= 0 for v in self.probe_spacings):
+            problems.append(f"probe_spacings must be positive; got {self.probe_spacings!r}")
+        return problems
+
+    @classmethod
+    def for_method(cls, method: str = "paper", **overrides) -> "Config":
+        """The configuration of a method of :data:`METHODS`: its settings, then ``overrides``.
+        ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets clipped to <= 0 for
+        20 behaviours, settings that capture reliably (chapter 5)."""
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+        return cls(**{**METHODS[method].settings, **overrides, "method": method})
+
+
+@dataclass(frozen=True)
+class Method:
+    """A training method: what it is, the settings it changes from the defaults, and what runs.
+
+    ``run(config, seeds, *, task, progress, initial_params, hooks)`` returns a ``result_type``."""
+
+    name: str
+    description: str
+    settings: Mapping
+    run: Callable[..., TrainingResult]
+    result_type: type
+
+
+METHODS: dict[str, Method] = {
+    "paper": Method("paper", "Algorithm 1 as published: NAF learning inside D, policy applied as learned.",
+                    {}, algorithm.train, TrainingResult),
+    "bias-removal": Method(
+        "bias-removal",
+        "ours: paper's NAF (sigma=0.5, TD targets clipped to <= 0, restarts of learners that do not hold "
+        "the state), then a model-free closed-loop fixed-point probe and removal of the policy's bias "
+        "u = mu(s) - mu(s*).",
+        {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2},
+        train_bias_removal, BiasRemovalResult),
+}
+
+#: Settings each method changes from the defaults (the paper's method changes nothing).
+METHOD_SETTINGS = {name: dict(method.settings) for name, method in METHODS.items()}
+
+
+def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=None, progress: bool = True,
+          initial_params=None, hooks=()) -> TrainingResult:
+    """Train ``len(seeds)`` learners with the method ``config.method`` (see :data:`METHODS`).
+
+    ``task`` (:func:`~chaos_naf.paper.task.make_task`) replaces the config's Gumowski–Mira task;
+    ``initial_params`` warm-starts the learners (see :func:`chaos_naf.paper.algorithm.train`);
+    ``hooks`` are called at the end of every behaviour. Returns the method's ``result_type``."""
+    config = Config() if config is None else config
+    if not isinstance(config, Config):
+        raise ValueError(f"config must be a chaos_naf.Config; got {type(config).__name__}")
+    return METHODS[config.method].run(config, seeds, task=task, progress=progress, initial_params=initial_params,
+                                      hooks=hooks)

@@ -1,0 +1,106 @@
+"""Checks of user-supplied values, shared by every module: one message format, ``ValueError``.
+
+Each check returns the value in its canonical type (``int``, ``float``, a float array) or raises a
+``ValueError`` of one line that names the value and says what is allowed. Booleans are never
+numbers here (``True`` is not a count of 1), and numpy scalars are accepted and converted.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+
+__all__ = ["check_integer", "check_number", "check_positive", "check_vector", "check_states", "as_batch",
+           "check_finite"]
+
+
+def check_integer(name: str, value, minimum: int | None = 1) -> int:
+    """``value`` as an ``int`` >= ``minimum`` (None: any integer); booleans and floats are refused."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
+        raise ValueError(f"{name} must be an integer{_at_least(minimum)}; got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be an integer{_at_least(minimum)}; got {value!r}")
+    return value
+
+
+def _at_least(minimum) -> str:
+    return "" if minimum is None else f" >= {minimum}"
+
+
+def check_number(name: str, value, *, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False, allow_inf: bool = False) -> float:
+    """``value`` as a finite ``float`` (``allow_inf``: +-inf too) in the interval given by ``low``,
+    ``high`` (closed unless ``low_open``/``high_open``); booleans and strings are refused."""
+    allowed = _interval(low, high, low_open, high_open)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Real, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a {'number' if allow_inf else 'finite number'}{allowed}; got {value!r}")
+    number = float(value)
+    if math.isnan(number) or (math.isinf(number) and not allow_inf):
+        raise ValueError(f"{name} must be a finite number{allowed}; got {value!r}")
+    if low is not None and (number < low or (low_open and number == low)):
+        raise ValueError(f"{name} must be a number{allowed}; got {value!r}")
+    if high is not None and (number > high or (high_open and number == high)):
+        raise ValueError(f"{name} must be a number{allowed}; got {value!r}")
+    return number
+
+
+def _interval(low, high, low_open, high_open) -> str:
+    if low is None and high is None:
+        return ""
+    if high is None:
+        return f" {'>' if low_open else '>='} {low:g}"
+    if low is None:
+        return f" {'<' if high_open else '<='} {high:g}"
+    return f" in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+
+def check_positive(name: str, value, allow_inf: bool = False) -> float:
+    """``value`` as a float > 0 (finite unless ``allow_inf``)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number; got {value!r}") from None
+    if isinstance(value, (bool, np.bool_)) or not (number > 0 and (allow_inf or math.isfinite(number))):
+        raise ValueError(f"{name} must be a positive{'' if allow_inf else ' finite'} number; got {value!r}")
+    return number
+
+
+def check_vector(name: str, value, size: int) -> np.ndarray:
+    """``value`` as a finite float vector of ``size`` entries (a scalar is a vector of one)."""
+    try:
+        array = np.asarray(value, dtype=float).reshape(-1) if np.ndim(value) else np.full(1, float(value))
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must hold {size} finite number(s); got {value!r}") from None
+    if array.shape != (size,):
+        raise ValueError(f"{name} must hold {size} number(s); got shape {np.shape(value)}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite; got {array.tolist()}")
+    return array
+
+
+def check_states(x, n: int) -> np.ndarray:
+    """States as a float array of shape (N, n)."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[1] != n:
+        raise ValueError(f"states must have shape (N, {n}); got {x.shape}")
+    return x
+
+
+def as_batch(name: str, value, width: int) -> np.ndarray:
+    """``value`` as a float array of shape (N, width); a single row (width,) is N = 1."""
+    array = np.asarray(value, dtype=float)
+    if array.ndim == 1 and array.shape[0] == width:
+        array = array[None, :]
+    if array.ndim != 2 or array.shape[1] != width:
+        raise ValueError(f"{name} must have shape (N, {width}); got shape {np.shape(value)}")
+    return array
+
+
+def check_finite(**values) -> None:
+    """A ValueError naming the first parameter that is not a finite number."""
+    for label, value in values.items():
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Real, np.floating, np.integer)) \
+                or not np.isfinite(value):
+            raise ValueError(f"{label} must be a finite number; got {value!r}")

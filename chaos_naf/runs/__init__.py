@@ -1,0 +1,14 @@
+"""Run infrastructure: what computes, stores and reports runs of the methods.
+
+=====================  ================================================================
+module                 what
+=====================  ================================================================
+``cache``              the result cache of training runs and re-learning stages
+``book``               the book's two 100-learner runs, defined once
+``ablation``           ablations of the bias-removal method
+``outcomes``           the criteria (captures, precise) and intervals (t, Wilson)
+``run_folder``         the folder ``chaos-naf train`` writes and ``evaluate`` reads
+``plotting``           the book's figure helpers
+``cli``                the ``chaos-naf`` command line
+=====================  ================================================================
+"""
