@@ -80,9 +80,12 @@ class GreedyPolicy:
         pass
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        s, inside = self.region.phi(x.reshape(self.n_learners, -1, self.state_dim))
-        u = self.act(s)
-        u[~inside] = 0.0
+        return self.inputs_from(*self.region.phi(x))
+
+    def inputs_from(self, s: np.ndarray, inside: np.ndarray) -> np.ndarray:
+        """The inputs for states already transformed by ``region.phi``: ``s`` (N, n), ``inside`` (N,)."""
+        u = self.act(s.reshape(self.n_learners, -1, self.state_dim))
+        u[~inside.reshape(self.n_learners, -1)] = 0.0
         return u.reshape(-1, self.input_dim)
 
 
@@ -199,6 +202,9 @@ def _plain_loop(system, controller, x, steps, region, reward, record) -> ClosedL
     if record:
         trajectory[0] = x
     with_reward = reward is not None
+    # A greedy policy on the loop's own region is given the transformed states the reward needs
+    # anyway: phi once per step.
+    fused = with_reward and isinstance(controller, GreedyPolicy) and controller.region == region
     if with_reward:
         reward_sum = np.zeros(N)
         transitions = np.zeros(N, dtype=np.int64)
@@ -207,14 +213,16 @@ def _plain_loop(system, controller, x, steps, region, reward, record) -> ClosedL
     previous = x
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(steps):
-            u = inputs_of(controller, x)
+            u = controller.inputs_from(s, inside) if fused else inputs_of(controller, x)
             u[~np.isfinite(u)] = 0.0
             previous = x
             x = system.step(x, u)
             if with_reward:
                 s_next, inside_next = region.phi(x)
-                r = reward(s, u, s_next, inside_next)
-                reward_sum[inside] += r[inside]
+                if inside.any():
+                    # only transitions that start in D count; the reward of a row does not depend
+                    # on the others, so the rewards of those rows alone are the same numbers
+                    reward_sum[inside] += reward(s[inside], u[inside], s_next[inside], inside_next[inside])
                 transitions += inside
                 s, inside = s_next, inside_next
             if record:

@@ -64,7 +64,13 @@ class BoxRegion:
         # Compare with low and high themselves: |x - mid| <= half rounds the boundary of D (which
         # belongs to D) outside for about a third of boxes. NaN compares False, so it is outside.
         x = np.asarray(x, dtype=float)
-        return np.logical_and.reduce((x >= self._low) & (x <= self._high), axis=-1)
+        low, high = self._low, self._high
+        column = x[..., 0]
+        inside = (column >= low[0]) & (column <= high[0])
+        for i in range(1, len(low)):   # one column at a time: the same test, no (…, n) temporaries
+            column = x[..., i]
+            inside &= (column >= low[i]) & (column <= high[i])
+        return inside
 
     def phi(self, x):
         """Eq. (5): ``(s, inside)`` with ``s = x - x_hat_f`` (zeros where ``x`` is outside D)."""
