@@ -1,22 +1,24 @@
-"""Speed figures of chaos_naf (prints numbers; asserts nothing).
+"""Speed figures of chaos_naf, optionally side by side with another git revision (prints numbers;
+asserts nothing; performance goals are read off its output, never checked by timed tests).
 
-    .venv/bin/python benchmarks/bench.py            # paper settings (a few minutes on 2 cores)
-    .venv/bin/python benchmarks/bench.py --quick    # a smaller version (well under a minute)
-    .venv/bin/python benchmarks/bench.py --json     # also print the figures as one JSON object
-    .venv/bin/python benchmarks/bench.py --book-runs   # also time the book's two 100-learner runs (~15 min)
+    .venv/bin/python benchmarks/bench.py                       # this working tree
+    .venv/bin/python benchmarks/bench.py --against fa2c3fb     # and revision fa2c3fb, with ratios
+    .venv/bin/python benchmarks/bench.py --quick               # smaller sizes (a minute or two)
+    .venv/bin/python benchmarks/bench.py --protocol 0          # skip the 100 x 60 protocol run
 
-Figures:
+Figures, each measured in a fresh process whose ``chaos_naf`` is the tree being measured:
 
-1. uncontrolled map updates per second: ``GumowskiMira.iterate_uncontrolled`` on one chunk of
-   16384 states, ``GumowskiMira.step`` on the same chunk, and the whole region estimation;
-2. region estimation wall time with the paper's settings (goal: <= 2 s);
-3. training seconds per episode for E = 1 and E = 100 learners stepped together, with K = 10800
-   (goal: ratio <= 5, and 100 learners x 60 episodes extrapolated under 10 minutes). An episode is
-   one behaviour of Algorithm 1 plus the greedy evaluation that follows it (``Config.eval_starts``
-   starts per learner); both are timed separately by wrapping the trainer's methods;
-4. with ``--book-runs``: the wall time of the book's two 100-learner runs end to end, trained
-   afresh (never read from the cache): the paper's method with 40 behaviours and ``bias-removal``
-   with its restarts, probes, self-checks and retraining.
+1. uncontrolled map updates per second (``GumowskiMira.step`` on a chunk of 16384 states);
+2. one behaviour of Algorithm 1 for E = 1 and E = 100 learners (K = 10800), split into the training
+   behaviour (``Learners.behaviour``: exploration, storage, updates) and the greedy evaluation that
+   follows it (``Learners.greedy_metrics`` from ``eval_starts`` starts per learner);
+3. the paper protocol: 100 learners x 60 behaviours (``--protocol M`` behaviours), wall time of the
+   whole ``train``; this tree uses :func:`chaos_naf.runs.parallel.train_in_parallel` on every core
+   it may use, an older revision its own ``train``;
+4. with ``--device cuda`` where torch sees a GPU: figure 2 for E = 100 and E = 1000 on that device.
+
+``--against REV`` checks REV out into a temporary git worktree, measures it in the same run with the
+same sizes, and prints the ratio REV / this tree for every figure.
 """
 from __future__ import annotations
 
@@ -24,172 +26,164 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
-from contextlib import contextmanager
+from pathlib import Path
 
-import numpy as np
-
-
-def _rate(count: float, seconds: float) -> str:
-    return f"{count / seconds / 1e6:8.1f} M updates/s"
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def bench_map(chunk: int, steps: int) -> dict:
-    from chaos_naf.systems import GumowskiMira
+# ----------------------------------------------------------------------------------- measurement
+def _api():
+    """The training internals of whichever layout is imported (this one, or the flat one of older revisions)."""
+    import chaos_naf
 
-    system = GumowskiMira()
-    rng = np.random.default_rng(0)
-    x0 = rng.uniform(-3, 3, size=(chunk, 2))
-    system.iterate_uncontrolled(x0[:, 0].copy(), x0[:, 1].copy(), 10, lambda *a: None)  # warm up
-    started = time.perf_counter()
-    system.iterate_uncontrolled(x0[:, 0].copy(), x0[:, 1].copy(), steps, lambda *a: None)
-    fast = time.perf_counter() - started
-    x = x0.copy()
+    # Decide by the measured tree's own files (an editable install of another tree can still
+    # resolve submodules that this tree does not have).
+    package = Path(chaos_naf.__file__).parent
+    if (package / "paper" / "algorithm.py").is_file():
+        from chaos_naf.paper.algorithm import LearnerStreams, Learners
+    else:  # revisions before the paper/ours/runs layout
+        from chaos_naf.trainer import LearnerStreams
+        from chaos_naf.trainer import _Learners as Learners
+    train_in_parallel = default_workers = None
+    if (package / "runs" / "parallel.py").is_file():
+        from chaos_naf.runs.parallel import default_workers, train_in_parallel
+    return chaos_naf, Learners, LearnerStreams, train_in_parallel, default_workers
+
+
+def measure(quick: bool, protocol: int, device: str) -> dict:
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    chaos_naf, Learners, LearnerStreams, train_in_parallel, default_workers = _api()
+    figures = {"chaos_naf": str(Path(chaos_naf.__file__).parent), "numpy": np.__version__, "torch": torch.__version__}
+
+    system = chaos_naf.GumowskiMira()
+    x = np.random.default_rng(0).uniform(-3, 3, size=(16384, 2))
+    steps = 100 if quick else 500
     started = time.perf_counter()
     for _ in range(steps):
         x = system.step(x)
-    plain = time.perf_counter() - started
-    return {"chunk": chunk, "steps": steps, "iterate_uncontrolled_updates_per_s": chunk * steps / fast,
-            "step_updates_per_s": chunk * steps / plain}
+    figures["map_updates_per_s"] = 16384 * steps / (time.perf_counter() - started)
 
-
-def bench_region(config) -> dict:
-    from chaos_naf.region import estimate_fixed_points
-    from chaos_naf.systems import GumowskiMira
-
-    started = time.perf_counter()
-    estimate = estimate_fixed_points(GumowskiMira(config.b, config.eta), n_initial=config.observe_initial,
-                                     n_steps=config.observe_steps, eps=config.eps, p=config.p,
-                                     seed=config.region_seed, init_low=config.init_low, init_high=config.init_high)
-    wall = time.perf_counter() - started
-    return {"observe_initial": config.observe_initial, "observe_steps": config.observe_steps,
-            "n_observed": estimate.n_observed, "n_kept": int(len(estimate.samples)),
-            "fixed_point": estimate.fixed_point.tolist(), "wall_s": wall,
-            "updates_per_s": estimate.n_observed / wall}
-
-
-@contextmanager
-def _timed_trainer(timings: dict):
-    """Wrap the trainer's behaviour and greedy evaluation to time them (benchmark only)."""
-    from chaos_naf import trainer
-
-    originals = {name: getattr(trainer._Learners, name) for name in ("behaviour", "greedy_metrics")}
-
-    def wrap(name):
-        original = originals[name]
-
-        def timed(self, *args, **kwargs):
-            started = time.perf_counter()
-            try:
-                return original(self, *args, **kwargs)
-            finally:
-                timings.setdefault(name, []).append(time.perf_counter() - started)
-        return timed
-
-    for name in originals:
-        setattr(trainer._Learners, name, wrap(name))
-    try:
-        yield
-    finally:
-        for name, original in originals.items():
-            setattr(trainer._Learners, name, original)
-
-
-def bench_training(config, task, learners: int) -> dict:
-    from chaos_naf.trainer import train
-
-    timings: dict = {}
-    with _timed_trainer(timings):
-        result = train(config, seeds=list(range(learners)), task=task, progress=False)
-    behaviours = timings["behaviour"]
-    evaluations = timings["greedy_metrics"]
-    per_episode_eval = evaluations[:-1]           # the last call is the final evaluation
-    episode = [b + e for b, e in zip(behaviours, per_episode_eval)]
-    return {"learners": learners, "episodes": config.behaviours, "K": config.steps_per_behaviour,
-            "wall_s": result.wall_time_s, "behaviour_s": float(np.mean(behaviours)),
-            "episode_eval_s": float(np.mean(per_episode_eval)), "episode_s": float(np.mean(episode)),
-            "final_eval_s": evaluations[-1]}
-
-
-def bench_book_runs() -> dict:
-    from chaos_naf.experiments import BOOK_SEEDS, improved_config, paper_config
-    from chaos_naf.trainer import train
-
-    figures = {}
-    for name, config in (("paper", paper_config()), ("bias-removal", improved_config())):
+    K = 2000 if quick else 10800
+    config = chaos_naf.Config(steps_per_behaviour=K, observe_initial=2000 if quick else 20000)
+    task = chaos_naf.make_task(config)
+    for E in (1, 100):
+        learners = Learners(config, task, [LearnerStreams(seed) for seed in range(E)])
         started = time.perf_counter()
-        result = train(config, BOOK_SEEDS, progress=True)
-        figures[name] = {"learners": len(BOOK_SEEDS), "behaviours": config.behaviours,
-                         "wall_s": time.perf_counter() - started,
-                         "retrained_learners": int((np.asarray(result.attempts) > 1).sum())}
+        learners.behaviour()
+        training = time.perf_counter() - started
+        started = time.perf_counter()
+        learners.greedy_metrics(config.eval_starts, [s.eval for s in learners.streams])
+        figures[f"behaviour_E{E}"] = {"training_s": training, "evaluation_s": time.perf_counter() - started}
+    if protocol:
+        protocol_config = chaos_naf.Config(behaviours=protocol, observe_initial=config.observe_initial,
+                                           steps_per_behaviour=K)
+        started = time.perf_counter()
+        if train_in_parallel is not None:
+            train_in_parallel(protocol_config, range(100), task=task, workers=default_workers())
+            figures["protocol_workers"] = min(default_workers(), 100)
+        else:
+            chaos_naf.train(protocol_config, range(100), task=task, progress=False)
+            figures["protocol_workers"] = 1
+        figures["protocol_s"] = time.perf_counter() - started
+        figures["protocol"] = {"learners": 100, "behaviours": protocol, "K": K}
+    if device != "cpu":
+        if not torch.cuda.is_available():
+            figures["device"] = f"{device}: torch sees no GPU here"
+        else:
+            gpu_config = config.replace(device=device)
+            for E in (100, 1000):
+                learners = Learners(gpu_config, task, [LearnerStreams(seed) for seed in range(E)])
+                started = time.perf_counter()
+                learners.behaviour()
+                training = time.perf_counter() - started
+                started = time.perf_counter()
+                learners.greedy_metrics(gpu_config.eval_starts, [s.eval for s in learners.streams])
+                figures[f"{device}_behaviour_E{E}"] = {"training_s": training,
+                                                       "evaluation_s": time.perf_counter() - started}
     return figures
+
+
+# ------------------------------------------------------------------------------------ reporting
+def _run_in(tree: Path, args) -> dict:
+    """Measure the package in ``tree`` in a fresh process (its folder first on the import path)."""
+    command = [sys.executable, str(Path(__file__).resolve()), "--measure", "--protocol", str(args.protocol),
+               "--device", args.device] + (["--quick"] if args.quick else [])
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    out = subprocess.run(command, cwd=tempfile.gettempdir(), env=env, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"bench.py: measuring {tree} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _rows(figures: dict) -> list[tuple[str, float, str]]:
+    rows = [("map updates per second", figures["map_updates_per_s"] / 1e6, "M/s")]
+    for E in (1, 100):
+        b = figures[f"behaviour_E{E}"]
+        rows += [(f"E = {E:>3}: training behaviour", b["training_s"], "s"),
+                 (f"E = {E:>3}: greedy evaluation", b["evaluation_s"], "s"),
+                 (f"E = {E:>3}: behaviour + evaluation", b["training_s"] + b["evaluation_s"], "s")]
+    if "protocol_s" in figures:
+        p = figures["protocol"]
+        rows.append((f"protocol {p['learners']} x {p['behaviours']} (K = {p['K']}), "
+                     f"{figures['protocol_workers']} process(es)", figures["protocol_s"], "s"))
+    for key, value in figures.items():
+        if key.endswith(("_behaviour_E100", "_behaviour_E1000")):
+            rows.append((f"{key}: training + evaluation", value["training_s"] + value["evaluation_s"], "s"))
+    return rows
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="smaller sizes (for a smoke test)")
+    parser.add_argument("--quick", action="store_true", help="K = 2000 and a smaller region estimate")
+    parser.add_argument("--protocol", type=int, default=60, metavar="M",
+                        help="behaviours of the 100-learner protocol run (default 60; 0 skips it)")
+    parser.add_argument("--against", metavar="REV", help="also measure this git revision and print ratios")
+    parser.add_argument("--device", default="cpu", help="also time figure 2 on this torch device (e.g. cuda)")
     parser.add_argument("--json", action="store_true", help="also print all figures as one JSON object")
-    parser.add_argument("--learners", type=int, default=None, help="the large E (default 100, quick: 20)")
-    parser.add_argument("--book-runs", action="store_true",
-                        help="also time the book's two 100-learner runs end to end (about 15 minutes)")
+    parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)  # one side, as JSON
     args = parser.parse_args(argv)
-    if args.learners is not None and args.learners < 2:
-        parser.error(f"--learners must be at least 2; got {args.learners}")
-
-    import torch
-
-    from chaos_naf.config import Config
-    from chaos_naf.task import make_task
-
-    quick = args.quick
-    large = args.learners or (20 if quick else 100)
-    print(f"chaos_naf benchmark ({'quick' if quick else 'paper settings'}); python {platform.python_version()}, "
-          f"numpy {np.__version__}, torch {torch.__version__} (training on 1 thread), "
-          f"{os.cpu_count()} cpu(s), load average {os.getloadavg()[0]:.1f}")
-    figures: dict = {"quick": quick}
-
-    figures["map"] = m = bench_map(16384, 200 if quick else 1000)
-    print("\n1. uncontrolled Gumowski-Mira map, chunk of 16384 states")
-    print(f"   iterate_uncontrolled  {_rate(m['chunk'] * m['steps'], m['chunk'] * m['steps'] / m['iterate_uncontrolled_updates_per_s'])}")
-    print(f"   step                  {_rate(m['chunk'] * m['steps'], m['chunk'] * m['steps'] / m['step_updates_per_s'])}")
-
-    region_config = Config(observe_initial=2000) if quick else Config()
-    figures["region"] = r = bench_region(region_config)
-    print(f"\n2. region estimation ({r['observe_initial']} x {r['observe_steps']} = {r['n_observed']:.2e} updates, "
-          f"eps {region_config.eps}, p {region_config.p})")
-    print(f"   wall time {r['wall_s']:.2f} s (goal <= 2 s with the paper's settings), "
-          f"{r['updates_per_s'] / 1e6:.1f} M updates/s, {r['n_kept']} kept, "
-          f"x_hat_f = [{r['fixed_point'][0]:.4f}, {r['fixed_point'][1]:.4f}]")
-
-    K = 2000 if quick else Config.steps_per_behaviour
-    train_config = Config(behaviours=2, steps_per_behaviour=K, observe_initial=region_config.observe_initial,
-                          final_eval_starts=Config.eval_starts)
-    task = make_task(train_config)
-    print(f"\n3. training, K = {K}, {train_config.behaviours} episodes, eval_starts = {train_config.eval_starts} "
-          f"(region estimated once, outside the timing)")
-    runs = []
-    for E in (1, large):
-        run = bench_training(train_config, task, E)
-        runs.append(run)
-        print(f"   E = {E:>3}: {run['episode_s']:7.2f} s per episode (behaviour {run['behaviour_s']:.2f} s + greedy "
-              f"evaluation {run['episode_eval_s']:.2f} s), {run['episode_s'] / E:.3f} s per learner-episode",
-              flush=True)
-    one, many = runs
-    ratio = many["episode_s"] / one["episode_s"]
-    extrapolated = 60 * many["episode_s"] * (Config.steps_per_behaviour / K)
-    print(f"   ratio E={large} / E=1: {ratio:.1f} (goal <= 5)")
-    print(f"   {large} learners x 60 episodes of K = 10800, extrapolated: {extrapolated / 60:.1f} min "
-          f"(goal < 10 min for 100 learners; final evaluation not included)")
-    figures["training"] = {"runs": runs, "ratio": ratio, "extrapolated_60_episodes_s": extrapolated}
-    if args.book_runs:
-        figures["book_runs"] = book = bench_book_runs()
-        print("\n4. the book's 100-learner runs, trained afresh")
-        for name, run in book.items():
-            print(f"   {name:13s} {run['behaviours']} behaviours: {run['wall_s'] / 60:.1f} min"
-                  f" ({run['retrained_learners']} learners retrained)")
+    if args.protocol < 0:
+        parser.error(f"--protocol must be >= 0; got {args.protocol}")
+    if args.measure:
+        print(json.dumps(measure(args.quick, args.protocol, args.device)))
+        return 0
+    print(f"chaos_naf benchmark ({'quick' if args.quick else 'paper sizes'}); python {platform.python_version()}, "
+          f"{os.cpu_count()} cpu(s), load average {os.getloadavg()[0]:.1f}", flush=True)
+    sides = {"this tree": _run_in(ROOT, args)}
+    if args.against:
+        folder = Path(tempfile.mkdtemp(prefix="chaos_naf-bench-"))
+        worktree = folder / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.against],
+                       check=True, capture_output=True)
+        try:
+            sides = {args.against: _run_in(worktree, args), **sides}
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
+    names = list(sides)
+    table = {name: _rows(figures) for name, figures in sides.items()}
+    print(f"{'figure':62s}" + "".join(f"{name:>14s}" for name in names) + ("   ratio" if len(names) == 2 else ""))
+    for i, (label, value, unit) in enumerate(table[names[-1]]):
+        cells = []
+        for name in names:
+            rows = table[name]
+            same = i < len(rows) and rows[i][0].split(",")[0] == label.split(",")[0]
+            cells.append(f"{rows[i][1]:11.2f} {unit:2s}" if same else f"{'-':>14s}")
+        ratio = ""
+        if len(names) == 2 and i < len(table[names[0]]) and table[names[0]][i][0].split(",")[0] == label.split(",")[0]:
+            old, new = table[names[0]][i][1], value
+            ratio = f"   {old / new:5.2f}x" if unit == "s" else f"   {new / old:5.2f}x"
+        print(f"{label:62s}" + "".join(cells) + ratio)
+    if len(names) == 2:
+        print("ratio: how many times faster this tree is (seconds: old / new; rates: new / old)")
     if args.json:
-        print(json.dumps(figures))
+        print(json.dumps(sides))
     return 0
 
 

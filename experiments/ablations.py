@@ -1,16 +1,46 @@
 """Full-scale ablations of the bias-removal method: 100 learners per variant, printed as a table.
 
     python experiments/ablations.py [--learners 100] [--behaviours 20] [--cache runs/ablation-cache]
+                                    [--workers N] [--ray-address ADDRESS]
 
-Each variant takes a few minutes on a 2-core machine; results are cached, so a rerun after an
-interruption only trains what is missing.
+Variants run in parallel: ``--workers`` local processes (default: the cores available), or the
+tasks of a Ray cluster with ``--ray-address`` (``pip install ray``; ``auto`` joins a running
+cluster). Every variant is deterministic from its seeds, so the table is the same as a sequential
+run's (``--workers 1``). Results are cached, so a rerun after an interruption only trains what is
+missing (with Ray, the cache folder must be shared by the workers).
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
 
-from chaos_naf.ablation import ABLATIONS, run_ablations
+from chaos_naf.runs.ablation import ABLATIONS, ablation_config, ablation_row, variant_result
+from chaos_naf.runs.parallel import default_workers
+
+
+def one_variant(name: str, learners: int, behaviours: int, cache: str) -> dict:
+    """The row of one variant (run in a worker process or a Ray task)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return ablation_row(variant_result(ablation_config(name, behaviours), range(learners), cache, progress=False))
+
+
+def run_variants(names, learners: int, behaviours: int, cache: str, workers: int, ray_address: str | None) -> dict:
+    if ray_address:
+        import ray
+
+        ray.init(address=ray_address)
+        remote = ray.remote(one_variant)
+        rows = ray.get([remote.remote(name, learners, behaviours, cache) for name in names])
+        return dict(zip(names, rows))
+    if workers <= 1:
+        return {name: one_variant(name, learners, behaviours, cache) for name in names}
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        futures = {name: pool.submit(one_variant, name, learners, behaviours, cache) for name in names}
+        return {name: future.result() for name, future in futures.items()}
 
 
 def main(argv=None) -> int:
@@ -19,10 +49,13 @@ def main(argv=None) -> int:
     parser.add_argument("--behaviours", type=int, default=20)
     parser.add_argument("--cache", default="runs/ablation-cache")
     parser.add_argument("--only", nargs="*", choices=list(ABLATIONS), default=list(ABLATIONS))
+    parser.add_argument("--workers", type=int, default=default_workers(), help="local processes (default: cores)")
+    parser.add_argument("--ray-address", help="run the variants as tasks of this Ray cluster instead")
     args = parser.parse_args(argv)
-    if args.learners < 2 or args.behaviours < 1:
-        parser.error(f"--learners must be >= 2 and --behaviours >= 1; got {args.learners}, {args.behaviours}")
-    rows = run_ablations(args.only, range(args.learners), args.behaviours, args.cache)
+    if args.learners < 2 or args.behaviours < 1 or args.workers < 1:
+        parser.error(f"--learners must be >= 2, --behaviours >= 1 and --workers >= 1; "
+                     f"got {args.learners}, {args.behaviours}, {args.workers}")
+    rows = run_variants(args.only, args.learners, args.behaviours, args.cache, args.workers, args.ray_address)
     print(f"{args.learners} learners, {args.behaviours} behaviours; share of learners, mean [99% CI]")
     columns = {"policy capture": "mu captures", "capture": "controller captures", "precise": "within 1e-3",
                "precise from x0": "from x0, 1e-3"}
