@@ -11,8 +11,10 @@ The package has three wings, and imports run one way (``runs`` → ``ours`` → 
   run folder, outcome criteria and intervals, plotting and the command line.
 
 The names below are imported on first use, so ``import chaos_naf`` stays light (no torch until a
-name that needs it is touched). Importing the package registers the gymnasium environment
-``"chaos_naf/GumowskiMira-v0"`` (:class:`chaos_naf.paper.env.GumowskiMiraEnv`).
+name that needs it is touched). Importing the package registers a gymnasium environment for every
+map (:mod:`chaos_naf.ours.systems_registry`): ``"chaos_naf/GumowskiMira-v0"``
+(:class:`chaos_naf.paper.env.GumowskiMiraEnv`), ``"chaos_naf/Henon-v0"``, ``"chaos_naf/Logistic-v0"``
+and ``"chaos_naf/RosslerReturnMap-v0"``, each with ``max_episode_steps`` = K of its runs.
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ _EXPORTS = {
     "ControlLaw": "paper.evaluation",
     "closed_loop": "paper.evaluation",
     "simulate": "paper.evaluation",
+    "ControlledMapEnv": "paper.env",
     "GumowskiMiraEnv": "paper.env",
     # the methods and our additions (chaos_naf.ours)
     "Config": "ours.methods",
@@ -46,6 +49,7 @@ _EXPORTS = {
     "Logistic": "ours.maps",
     "Rescaled": "ours.maps",
     "RosslerReturnMap": "ours.flows",
+    "SYSTEMS": "ours.systems_registry",
     # run infrastructure (chaos_naf.runs)
     "cached_train": "runs.cache",
 }
@@ -67,11 +71,10 @@ def __dir__():
 
 
 def _register_env() -> None:
-    import gymnasium
+    """Register every map's gymnasium id (light: the maps are imported when an env is made)."""
+    from .ours.systems_registry import register_envs
 
-    env_id = "chaos_naf/GumowskiMira-v0"
-    if env_id not in gymnasium.registry:
-        gymnasium.register(id=env_id, entry_point="chaos_naf.paper.env:GumowskiMiraEnv")
+    register_envs()
 
 
 _register_env()

@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     rows = run_variants(args.only, args.learners, args.behaviours, args.cache, args.workers, args.ray_address)
     print(f"{args.learners} learners, {args.behaviours} behaviours; share of learners, mean [99% CI]")
     columns = {"policy capture": "mu captures", "capture": "controller captures", "precise": "within 1e-3",
-               "precise from x0": "from x0, 1e-3"}
+               "precise from x0": "from x0, 1e-3", "exact": "within 1e-9", "exact from x0": "from x0, 1e-9"}
     print(f"{'variant':40s} " + " ".join(f"{title:>20s}" for title in columns.values()) + f" {'minutes':>8s}")
     for name, row in rows.items():
         cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in (row[key] for key in columns)]

@@ -19,6 +19,8 @@ REFERENCE_FILE = Path(__file__).parent / "data" / "reference_fa2c3fb.npz"
 #: Short runs on every kind of system, both methods; restarts and retraining both occur.
 SMALL = dict(behaviours=3, steps_per_behaviour=600, update_interval=20, observe_initial=2000,
              observe_steps=2000, eval_starts=3, final_eval_starts=5, learning_starts=8)
+#: The bias removal as it was at fa2c3fb: the network's own float32 precision, fixed probe stages.
+FLOAT32_PROBES = dict(probe_precision="float32", probe_tolerance=1e-6, probe_refinements=0, self_check_distance=None)
 ROSSLER = dict(eps=0.05, observe_initial=100, observe_steps=30, init_low=(-9.0, 0.0), init_high=(-3.0, 0.05),
                start_burn_in=5, region_half_width=0.5, steps_per_behaviour=40, behaviours=2,
                update_interval=1, updates_per_round=1, eval_starts=2, final_eval_starts=3, learning_starts=16)
@@ -32,16 +34,16 @@ def cases():
     henon = chaos_naf.Henon()
     return {
         "gm-paper": (Config.for_method("paper", **SMALL), [0, 1, 2], None),
-        "gm-bias-removal": (Config.for_method("bias-removal", **SMALL, restart_checks=(1,), retrain_attempts=1,
+        "gm-bias-removal": (Config.for_method("bias-removal", **SMALL, **FLOAT32_PROBES, restart_checks=(1,), retrain_attempts=1,
                                               probe_steps=400, self_check_runs=2), [0, 1, 2], None),
-        "gm-bias-removal-captured": (Config.for_method("bias-removal", behaviours=8, observe_initial=2000,
+        "gm-bias-removal-captured": (Config.for_method("bias-removal", **FLOAT32_PROBES, behaviours=8, observe_initial=2000,
                                                        observe_steps=2000, final_eval_starts=8, retrain_attempts=0,
                                                        restart_checks=(4,), self_check_runs=2), [0, 1, 2], None),
         "henon-rescaled-paper": (Config.for_method("paper", **{**SMALL, "init_low": (-0.3, -0.1),
                                                               "init_high": (0.3, 0.1)}, eps=0.02),
                                  [4, 5], chaos_naf.Rescaled(henon, henon.true_fixed_points()[0], 0.2)),
         "logistic-bias-removal": (Config.for_method("bias-removal", **{**SMALL, "init_low": (0.1,),
-                                                                       "init_high": (0.9,)},
+                                                                       "init_high": (0.9,)}, **FLOAT32_PROBES,
                                                     region_half_width=0.05, probe_steps=300, retrain_attempts=0,
                                                     self_check_runs=2),
                                   [7], chaos_naf.Logistic()),

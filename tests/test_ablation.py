@@ -1,12 +1,11 @@
-"""The ablation variants of the bias-removal method: each changes one thing at a time."""
+"""The ablation variants of the bias-removal method (chaos_naf.runs.ablation): each changes one thing at a time."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from chaos_naf.ablation import ABLATIONS, ablation_config, ablation_row
-from chaos_naf.config import Config
-from chaos_naf.trainer import train
+from chaos_naf import Config, train
+from chaos_naf.runs.ablation import ABLATIONS, FLOAT32_PROBES, ablation_config, ablation_row
 
 
 def test_every_variant_is_a_valid_config_with_the_asked_behaviours():
@@ -20,10 +19,14 @@ def test_the_last_variant_is_the_full_method():
 
 
 def test_each_step_of_the_ladder_adds_one_change():
-    without_restarts = ablation_config("sigma 0.5 + clip + bias removal", 20)
+    without_restarts = ablation_config("sigma 0.5 + clip + bias removal (float32)", 20)
     with_restarts = ablation_config("... + restarts on the capture check", 20)
     assert without_restarts.replace(restart_checks=with_restarts.restart_checks) == with_restarts
-    assert with_restarts.replace(retrain_attempts=2) == ablation_config("... + retrain failed self-checks", 20)
+    with_retraining = ablation_config("... + retrain failed self-checks", 20)
+    assert with_restarts.replace(retrain_attempts=2) == with_retraining
+    method = ablation_config("... + float64 probes and certified self-check (= bias-removal)", 20)
+    assert method == Config.for_method("bias-removal")
+    assert with_retraining.replace(**{k: getattr(method, k) for k in FLOAT32_PROBES}) == method
 
 
 def test_unknown_variant_is_named_in_the_error():
@@ -33,15 +36,15 @@ def test_unknown_variant_is_named_in_the_error():
 
 def test_row_shares_lie_in_their_intervals(tiny_config, tiny_task):
     row = ablation_row(train(tiny_config, [0, 1, 2], task=tiny_task, progress=False))
-    for key in ("policy capture", "capture", "precise", "precise from x0"):
+    for key in ("policy capture", "capture", "precise", "precise from x0", "exact", "exact from x0"):
         mean, low, high = row[key]
         assert 0.0 <= mean <= 1.0 and low <= mean <= high
     assert row["wall_time_s"] > 0
 
 
 def test_bias_removal_without_retraining_reuses_the_paper_stage(tiny_config, tiny_task, tmp_path, monkeypatch):
-    import chaos_naf.ablation as ablation
-    import chaos_naf.task as task_module
+    import chaos_naf.paper.task as task_module
+    import chaos_naf.runs.ablation as ablation
 
     config = Config.for_method("bias-removal", **{k: getattr(tiny_config, k) for k in (
         "behaviours", "steps_per_behaviour", "update_interval", "observe_initial", "observe_steps",

@@ -1,4 +1,5 @@
-"""Algorithm 1: TD targets, the batched optimiser, soft updates, reproducibility and the ensemble."""
+"""Algorithm 1 (chaos_naf.paper.algorithm): TD targets, the batched optimiser, soft updates,
+reproducibility, the ensemble, warm starts and the behaviour hooks."""
 from __future__ import annotations
 
 import copy
@@ -7,8 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from chaos_naf.config import Config
-from chaos_naf.trainer import HISTORY_KEYS, BatchedAdam, LearnerStreams, _Learners, td_targets, train
+from chaos_naf import Config
+from chaos_naf.paper.algorithm import (HISTORY_KEYS, BatchedAdam, BehaviourEnd, LearnerStreams, Learners,
+                                       TrainingResult, greedy_metrics, td_targets, torch_threads_for, train,
+                                       value_extremes)
+from chaos_naf.paper.evaluation import grid_over_region
 
 from conftest import TINY
 
@@ -100,7 +104,7 @@ def test_learner_streams_are_reproducible_and_independent():
 
 @pytest.mark.parametrize("seed", [-1, 1.5, "3", None])
 def test_bad_seed_rejected(seed):
-    with pytest.raises(ValueError, match="non-negative integer"):
+    with pytest.raises(ValueError, match="a seed must be an integer >= 0"):
         LearnerStreams(seed)
 
 
@@ -109,14 +113,14 @@ def test_train_rejects_bad_seed_lists(tiny_config, tiny_task):
         train(tiny_config, [], task=tiny_task, progress=False)
     with pytest.raises(ValueError, match="distinct"):
         train(tiny_config, [3, 4, 3], task=tiny_task, progress=False)
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match="integer >= 0"):
         train(tiny_config, [1, -2], task=tiny_task, progress=False)
 
 
 # ------------------------------------------------------------------------------------ updates
 def _filled_learners(config, task, seeds, counts, seed=0):
-    """_Learners whose learner i holds counts[i] random transitions (a fifth of them terminal)."""
-    learners = _Learners(config, task, [LearnerStreams(s) for s in seeds])
+    """Learners whose learner i holds counts[i] random transitions (a fifth of them terminal)."""
+    learners = Learners(config, task, [LearnerStreams(s) for s in seeds])
     rng = np.random.default_rng(seed)
     E = len(seeds)
     for k in range(max(counts)):
@@ -130,7 +134,7 @@ def _filled_learners(config, task, seeds, counts, seed=0):
 
 
 def test_target_starts_equal_to_the_network(tiny_config, tiny_task):
-    learners = _Learners(tiny_config, tiny_task, [LearnerStreams(0), LearnerStreams(1)])
+    learners = Learners(tiny_config, tiny_task, [LearnerStreams(0), LearnerStreams(1)])
     for theta, theta_minus in zip(learners.network.params, learners.target):
         assert torch.equal(theta.detach(), theta_minus)
 
@@ -204,7 +208,7 @@ def test_no_active_learner_is_a_no_op(tiny_config, tiny_task):
 def test_behaviour_stores_only_transitions_from_d(tiny_task):
     """Lines 17-27: only transitions that start in D are stored; r = -q exactly where s' = s_out."""
     config = Config(**dict(TINY, steps_per_behaviour=3000))
-    learners = _Learners(config, tiny_task, [LearnerStreams(s) for s in (0, 1)])
+    learners = Learners(config, tiny_task, [LearnerStreams(s) for s in (0, 1)])
     reward_sum, stored, _ = learners.behaviour()
     np.testing.assert_array_equal(learners.buffers.size, stored)
     assert np.all(stored > 0)
@@ -249,7 +253,7 @@ def ensemble_runs(tiny_task):
     seeds = [10, 11, 12, 13]
     together = train(config, seeds, task=tiny_task, progress=False)
     alone = [train(config, [seed], task=tiny_task, progress=False) for seed in seeds]
-    initial = _Learners(config, tiny_task, [LearnerStreams(s) for s in seeds]).network
+    initial = Learners(config, tiny_task, [LearnerStreams(s) for s in seeds]).network
     return together, alone, initial
 
 
@@ -296,7 +300,7 @@ def test_short_training_beats_untrained_controller(paper_task):
     """
     config = Config(behaviours=8, eval_starts=2, final_eval_starts=8)
     seeds = list(range(6))
-    untrained = _Learners(config, paper_task, [LearnerStreams(s) for s in seeds])
+    untrained = Learners(config, paper_task, [LearnerStreams(s) for s in seeds])
     baseline = untrained.greedy_metrics(config.final_eval_starts, [LearnerStreams(s).eval for s in seeds])
     assert baseline["capture_fraction"].mean() <= 0.1
     assert baseline["mean_reward"].max() < -3.0
@@ -319,7 +323,7 @@ def test_warm_start_from_the_seeds_own_initial_weights_is_the_default_run(tiny_c
     """Only the weights are replaced: starting from the weights a seed would draw anyway gives the
     default run bit for bit (fresh optimiser, buffers and streams in both)."""
     seeds = [0, 1]
-    initial = _Learners(tiny_config, tiny_task, [LearnerStreams(s) for s in seeds]).network.clone_params()
+    initial = Learners(tiny_config, tiny_task, [LearnerStreams(s) for s in seeds]).network.clone_params()
     cold = train(tiny_config, seeds, task=tiny_task, progress=False)
     warm = train(tiny_config, seeds, task=tiny_task, progress=False, initial_params=initial)
     _assert_same_history(cold, warm)
@@ -348,3 +352,99 @@ def test_warm_start_rejects_mismatched_weights(tiny_config, tiny_task):
         train(tiny_config, [0, 1], task=tiny_task, progress=False, initial_params=one_learner)
     with pytest.raises(ValueError, match="weight tensors"):
         train(tiny_config, [0, 1], task=tiny_task, progress=False, initial_params=trained.network.params[:-1])
+
+
+# ------------------------------------------------------------------------------------ the result
+def test_the_papers_result_records_only_what_the_paper_does(tiny_config, tiny_task):
+    result = train(tiny_config, [3, 8], task=tiny_task, progress=False)
+    assert type(result) is TrainingResult
+    for name in ("attempts", "restarts", "fixed_point_estimates", "self_check_passed"):
+        assert not hasattr(result, name), name
+    assert result.bias is None and result.trained_seeds == [3, 8]
+    assert [result.learner_record(i) for i in range(2)] == [{"trained_seed": 3}, {"trained_seed": 8}]
+    assert set(result.final) >= {"capture_fraction", "mean_reward", "paper_start_final_state", "max_value"}
+
+
+# ------------------------------------------------------------------------------------ hooks
+def test_hooks_see_the_end_of_every_behaviour_and_change_nothing(tiny_config, tiny_task):
+    seen = []
+
+    def hook(end: BehaviourEnd):
+        assert isinstance(end.learners, Learners) and end.learners.seeds == [0, 1]
+        filled = np.isfinite(end.history["training_transitions"]).all(axis=1)
+        seen.append((end.index, {k: v.copy() for k, v in end.metrics.items()}, filled.copy()))
+
+    config = tiny_config.replace(behaviours=3)
+    hooked = train(config, [0, 1], task=tiny_task, progress=False, hooks=[hook])
+    plain = train(config, [0, 1], task=tiny_task, progress=False)
+    assert [index for index, _, _ in seen] == [0, 1, 2]
+    for index, metrics, filled in seen:
+        np.testing.assert_array_equal(filled, np.arange(3) <= index)        # rows 0..index filled
+        np.testing.assert_array_equal(metrics["capture_fraction"], hooked.history["capture_fraction"][index])
+        np.testing.assert_array_equal(metrics["mean_reward"], hooked.history["learning_curve"][index])
+    _assert_same_history(hooked, plain)
+    for a, b in zip(hooked.network.params, plain.network.params):
+        assert torch.equal(a.detach(), b.detach())
+
+
+# ------------------------------------------------------------------------------------ greedy metrics
+def test_greedy_metrics_are_the_closed_loop_of_the_networks_policy(tiny_config, tiny_task):
+    """Learners.greedy_metrics is greedy_metrics of the network's act plus value_extremes; the
+    reference start's final state is the plain greedy loop from Fig. 7's x0, learner by learner."""
+    seeds = [2, 5]
+    learners = Learners(tiny_config, tiny_task, [LearnerStreams(s) for s in seeds])
+    metrics = learners.greedy_metrics(3, [LearnerStreams(s).eval for s in seeds], with_paper_start=True)
+    direct = greedy_metrics(tiny_config, tiny_task, learners.network.act, [LearnerStreams(s).eval for s in seeds],
+                            3, with_reference_start=True)
+    direct.update(value_extremes(learners.network, tiny_task.region, tiny_config.eval_grid))
+    assert metrics.keys() == direct.keys()
+    for key in metrics:
+        np.testing.assert_array_equal(metrics[key], direct[key], err_msg=key)
+    system, region = tiny_task.system, tiny_task.region
+    x = np.broadcast_to(system.reference_start, (2, 2)).copy()
+    for _ in range(tiny_config.steps_per_behaviour):
+        s, inside = region.phi(x)
+        u = learners.network.act(s)
+        u[~inside] = 0.0
+        x = system.step(x, u)
+    np.testing.assert_array_equal(metrics["paper_start_final_state"], x)
+    np.testing.assert_array_equal(metrics["paper_start_final_input"], u)
+
+
+def test_greedy_metrics_refuse_a_diverging_loop(tiny_config):
+    """A closed loop that leaves the plant's basin is an error of the run, not a metric."""
+    from chaos_naf.ours.maps import Henon
+    from chaos_naf.paper.region import BoxRegion
+    from chaos_naf.paper.task import make_task
+
+    henon = Henon()
+    task = make_task(tiny_config, system=henon, region=BoxRegion.around(henon.true_fixed_points()[0], 0.2))
+    config = tiny_config.replace(start_burn_in=0)   # uniform starts in [-3, 3]^2: most escape to infinity
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        greedy_metrics(config, task, lambda s: np.zeros((*s.shape[:-1], 1)), [np.random.default_rng(0)], 4)
+
+
+def test_value_extremes_by_hand(tiny_config, tiny_task):
+    network = Learners(tiny_config, tiny_task, [LearnerStreams(s) for s in (0, 1)]).network
+    extremes = value_extremes(network, tiny_task.region, 7)
+    grid = torch.tensor(grid_over_region(tiny_task.region, 7), dtype=torch.float32)
+    with torch.no_grad():
+        out = network(grid.expand(2, -1, -1))
+    np.testing.assert_allclose(extremes["max_value"], out.value.max(dim=1).values.numpy(), rtol=1e-6)
+    # m = 1: P is the 1 x 1 matrix P_L^2, its eigenvalue itself
+    np.testing.assert_allclose(extremes["max_P"], out.P[..., 0, 0].max(dim=1).values.numpy(), rtol=1e-5)
+
+
+def test_torch_threads_for_runs_on_one_thread_and_restores_the_count(tiny_config):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch_threads_for(tiny_config):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError, match="inside"):
+            with torch_threads_for(tiny_config):
+                raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -1,15 +1,17 @@
-"""Classical baselines (ours): linearisation, identification, LQR, OGY, delayed feedback, closed loop."""
+"""Classical baselines (chaos_naf.ours.baselines, ours): linearisation, identification, LQR, OGY,
+delayed feedback; banks of controllers (chaos_naf.ours.bank); their closed loop."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from chaos_naf.baselines import (ControllerBank, DelayedFeedbackController, OGYController, closed_loop,
-                                 dfc_eigenvalues, dfc_rest_radius, dfc_spectral_radius, dlqr_gain,
-                                 identify_affine_model, linearize)
-from chaos_naf.controller import Controller
-from chaos_naf.region import BoxRegion
-from chaos_naf.systems import ControlledMap, GumowskiMira
+from chaos_naf.ours.bank import ControllerBank, bank_over_starts
+from chaos_naf.ours.baselines import (DelayedFeedbackController, OGYController, dfc_eigenvalues, dfc_rest_radius,
+                                      dfc_spectral_radius, dlqr_gain, identify_affine_model, linearize)
+from chaos_naf.paper.controller import Controller
+from chaos_naf.paper.evaluation import ControlLaw, SelectableControlLaw, closed_loop
+from chaos_naf.paper.region import BoxRegion
+from chaos_naf.paper.systems import ControlledMap, GumowskiMira
 
 from conftest import TRUE_FIXED_POINT
 
@@ -164,6 +166,11 @@ def test_closed_loop_counts_steps_effort_and_accepts_controllers_returning_n():
     plant = LinearMap([[0.5]], [[1.0]], [0.0])
 
     class Zero:  # returns shape (N,), as a Controller does for m = 1
+        stateful, state_dim, input_dim = False, 1, 1
+
+        def reset(self, x0):
+            pass
+
         def __call__(self, x):
             return np.zeros(len(x))
 
@@ -205,6 +212,16 @@ def test_bad_inputs_raise_value_error(true_model):
     rng = np.random.default_rng(0)
     region = BoxRegion.around(TRUE_FIXED_POINT, 1.0)
     ogy = OGYController(dlqr_gain(A, B), TRUE_FIXED_POINT, 0.05)
+
+    class ThreeInputs:  # claims the plant's one input, answers three
+        stateful, state_dim, input_dim = False, 2, 1
+
+        def reset(self, x0):
+            pass
+
+        def __call__(self, x):
+            return np.zeros((len(x), 3))
+
     bad_calls = [
         lambda: linearize(gm, [1.0, 0.0, 0.0]),
         lambda: linearize(gm, [np.nan, 0.0]),
@@ -231,7 +248,9 @@ def test_bad_inputs_raise_value_error(true_model):
         lambda: closed_loop(gm, ogy, [[1.0, 0.0]], 10, target=TRUE_FIXED_POINT, tolerance=0),
         lambda: closed_loop(gm, DelayedFeedbackController([1.0, 0.0], region), [[1.0, 0.0]], 10,
                             target=TRUE_FIXED_POINT, settle_window=5),
-        lambda: closed_loop(gm, lambda x: np.zeros((len(x), 3)), [[1.0, 0.0]], 10, target=TRUE_FIXED_POINT),
+        lambda: closed_loop(gm, ThreeInputs(), [[1.0, 0.0]], 10, target=TRUE_FIXED_POINT),
+        lambda: closed_loop(gm, lambda x: np.zeros((len(x), 1)), [[1.0, 0.0]], 10, target=TRUE_FIXED_POINT),
+        lambda: closed_loop(gm, OGYController([[1.0]], [1.0], 0.1), [[1.0, 0.0]], 10, target=TRUE_FIXED_POINT),
         lambda: ControllerBank([]),
         lambda: ControllerBank([ogy])(np.ones((3, 3))),
         lambda: ControllerBank([ogy, ogy])(np.ones((3, 2))),
@@ -249,3 +268,44 @@ def test_dfc_rest_radius_drops_only_the_constant_mode(gm):
     assert values.shape == (4,) and np.min(np.abs(values - 1.0)) < 1e-9   # the constant mode stays at 1
     assert dfc_spectral_radius(A, B, gain) == pytest.approx(np.abs(values).max())
     assert dfc_rest_radius(A, B, gain) < 1.0 <= dfc_spectral_radius(A, B, gain)
+
+
+# ---------------------------------------------------------------------------------- control laws
+def test_every_controller_follows_the_control_law_protocol():
+    region = BoxRegion.around(TRUE_FIXED_POINT, 1.0)
+    ogy = OGYController([[1.0, 0.5]], TRUE_FIXED_POINT, 0.05)
+    dfc = DelayedFeedbackController([1.0, 0.5], region)
+    params = [np.zeros((2, 4), np.float32), np.zeros(4, np.float32), np.zeros((4, 3), np.float32),
+              np.zeros(3, np.float32)]
+    naf = Controller(params, 2.0, region)
+    for law, stateful in ((ogy, False), (dfc, True), (naf, False), (ControllerBank([ogy, ogy]), False),
+                          (ControllerBank([ogy, dfc]), True)):
+        assert isinstance(law, ControlLaw), law
+        assert law.stateful is stateful and (law.state_dim, law.input_dim) == (2, 1)
+    assert isinstance(ControllerBank([ogy]), SelectableControlLaw)
+    assert not isinstance(ogy, SelectableControlLaw) and not isinstance(naf, SelectableControlLaw)
+    ogy.reset(np.zeros((3, 2)))            # stateless: nothing to forget
+    naf.reset(np.zeros((3, 2)))
+
+
+def test_bank_over_starts_is_every_member_alone(true_model):
+    """One batched loop of a bank from the same starts: each member's rows are its own closed loop."""
+    gm, A, B = true_model
+    region = BoxRegion.around(TRUE_FIXED_POINT, 1.0)
+    K = dlqr_gain(A, B)
+    members = [OGYController(K, TRUE_FIXED_POINT, 0.05), OGYController(0.5 * K, TRUE_FIXED_POINT, 0.03)]
+    x0 = TRUE_FIXED_POINT + np.random.default_rng(4).uniform(-0.03, 0.03, size=(6, 2))
+    bank = bank_over_starts(gm, members, x0, 300, target=TRUE_FIXED_POINT)
+    assert bank["final_state"].shape == (2, 6, 2) and bank["reached_step"].shape == (2, 6)
+    for i, member in enumerate(members):
+        alone = closed_loop(gm, member, x0, 300, target=TRUE_FIXED_POINT)
+        for key, value in alone.items():
+            np.testing.assert_allclose(bank[key][i], value, rtol=0, atol=1e-12, err_msg=f"member {i}: {key}")
+    # with a stateful member the bank runs every step (no settle window) and resets each member
+    dfcs = [DelayedFeedbackController([10.0, 4.0], region), DelayedFeedbackController([5.0, 2.0], region)]
+    stateful = bank_over_starts(gm, dfcs, x0, 200, target=TRUE_FIXED_POINT, settle_window=50)
+    assert np.all(stateful["settled_step"] == -1)
+    for i, member in enumerate(dfcs):
+        alone = closed_loop(gm, member, x0, 200, target=TRUE_FIXED_POINT)
+        np.testing.assert_allclose(stateful["final_state"][i], alone.final_state, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(stateful["effort"][i], alone.effort, rtol=1e-12)

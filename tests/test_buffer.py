@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chaos_naf.buffer import ReplayBuffers
+from chaos_naf.paper.buffer import ReplayBuffers
 
 
 def transition(E, value, n=2, m=1):

@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from chaos_naf import cli
-from chaos_naf.config import METHODS, Config
-from chaos_naf.controller import Controller
+from chaos_naf import Config
+from chaos_naf.ours.methods import METHODS
+from chaos_naf.paper.controller import Controller
+from chaos_naf.runs import cli
 
 #: Region estimation small enough for tests (a fraction of a second).
 SMALL_REGION = ["--observe-initial", "500", "--observe-steps", "2000"]
@@ -71,7 +72,7 @@ def test_estimate_text_and_options(capsys):
     (["train", "--learning-rate", "inf", "--out", "OUT"], "finite"),
     (["train", "--gamma", "1.5", "--out", "OUT"], "gamma"),            # a Config ValueError
     (["train", "--clip-td", "lots", "--out", "OUT"], "'none'"),
-    (["train", "--device", "tpu", "--out", "OUT"], "cpu or cuda"),
+    (["train", "--device", "tpu", "--out", "OUT"], "'cpu' or 'cuda'; got 'tpu'"),
     (["train"], "--out"),
     (["estimate", "--p", "3"], "1, 2 or inf"),
     (["estimate", "--eps", "-0.1"], "positive"),
@@ -101,13 +102,13 @@ def test_module_entry_point_prints_one_line_without_traceback(tmp_path):
 def test_train_help_lists_the_methods(capsys):
     assert cli.main(["train", "--help"]) == 0
     out = capsys.readouterr().out
-    for name, description in METHODS.items():
-        assert name in out and description in out
+    for name, method in METHODS.items():
+        assert name in out and method.description in out
 
 
 # ------------------------------------------------------------------------------------------- train
 def test_train_writes_history_controllers_and_summary(run_dir):
-    assert sorted(os.listdir(run_dir)) == ["controllers", "history.npz", "summary.json"]
+    assert sorted(os.listdir(run_dir)) == ["controllers", "history.npz", "progress.csv", "summary.json"]
     assert sorted(os.listdir(run_dir / "controllers")) == ["learner_000.pt", "learner_001.pt"]
     assert [p for p in os.listdir(run_dir.parent) if p != "run"] == []      # no temporary folders left
     with np.load(run_dir / "history.npz") as history:
@@ -148,7 +149,7 @@ def test_existing_output_is_refused_then_overwritten(run_dir, tmp_path, capsys):
     assert "--overwrite" in _error_line(capsys)
     assert os.listdir(out) == ["keep.txt"]
     assert cli.main(["train", *TINY_TRAIN, "-M", "1", "--out", str(out), "--overwrite"]) == 0
-    assert sorted(os.listdir(out)) == ["controllers", "history.npz", "summary.json"]
+    assert sorted(os.listdir(out)) == ["controllers", "history.npz", "progress.csv", "summary.json"]
     assert os.listdir(tmp_path) == ["run"]
 
 
@@ -159,7 +160,8 @@ def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(Controller, "save", broken)
     with pytest.raises(OSError, match="disk full"):
         cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--out", str(tmp_path / "run")])
-    assert os.listdir(tmp_path) == []
+    # no run folder and no temporary folder; the progress log of the failed run stays beside it
+    assert os.listdir(tmp_path) == ["run.progress.csv"]
 
 
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the trainer's progress text on all-NaN rewards

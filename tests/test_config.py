@@ -1,4 +1,6 @@
-"""The configuration: the paper's table as defaults, documented fields, validation, round trips."""
+"""The configuration: the paper's table as defaults (chaos_naf.paper.config.AlgorithmConfig), the
+methods and our settings on top (chaos_naf.ours.methods.Config), documented fields, validation,
+round trips."""
 from __future__ import annotations
 
 import ast
@@ -9,8 +11,31 @@ import json
 import numpy as np
 import pytest
 
-import chaos_naf.config as config_module
-from chaos_naf.config import METHODS, Config
+import chaos_naf
+import chaos_naf.ours.methods as methods_module
+import chaos_naf.paper.config as algorithm_config_module
+from chaos_naf.ours.methods import METHOD_SETTINGS, METHODS, Config, Method
+from chaos_naf.paper.algorithm import TrainingResult
+from chaos_naf.paper.config import AlgorithmConfig
+
+
+def _field_docs(module, class_name) -> dict:
+    """Field name -> the docstring that follows it in the class body of ``module`` (None if none)."""
+    tree = ast.parse(inspect.getsource(module))
+    cls = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == class_name)
+    docs = {}
+    body = cls.body
+    for i, node in enumerate(body):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            following = body[i + 1] if i + 1 < len(body) else None
+            ok = (isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
+                  and isinstance(following.value.value, str) and following.value.value.strip())
+            docs[node.target.id] = following.value.value if ok else None
+    return docs
+
+
+def _all_field_docs() -> dict:
+    return {**_field_docs(algorithm_config_module, "AlgorithmConfig"), **_field_docs(methods_module, "Config")}
 
 
 def test_defaults_are_the_papers_table():
@@ -24,34 +49,39 @@ def test_defaults_are_the_papers_table():
 
 
 def test_every_field_has_a_docstring_in_the_source():
-    tree = ast.parse(inspect.getsource(config_module))
-    cls = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Config")
-    documented = {}
-    body = cls.body
-    for i, node in enumerate(body):
-        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            following = body[i + 1] if i + 1 < len(body) else None
-            ok = (isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
-                  and isinstance(following.value.value, str) and following.value.value.strip())
-            documented[node.target.id] = bool(ok)
+    documented = _all_field_docs()
     fields = {f.name for f in dataclasses.fields(Config)}
     assert set(documented) == fields
-    missing = sorted(name for name, ok in documented.items() if not ok)
+    missing = sorted(name for name, doc in documented.items() if doc is None)
     assert not missing, f"fields without a docstring: {missing}"
 
 
+def test_algorithm_1_reads_only_its_own_fields():
+    """The paper's configuration holds Algorithm 1's settings; the methods' settings are ours."""
+    algorithm = {f.name for f in dataclasses.fields(AlgorithmConfig)}
+    ours = {f.name for f in dataclasses.fields(Config)} - algorithm
+    assert {"method", "restart_checks", "probe_offsets", "probe_spacings", "self_check_runs",
+            "retrain_attempts", "probe_steps"} <= ours
+    assert set(_field_docs(algorithm_config_module, "AlgorithmConfig")) == algorithm
+    assert set(_field_docs(methods_module, "Config")) == ours
+    assert issubclass(Config, AlgorithmConfig) and chaos_naf.Config is Config
+    assert chaos_naf.AlgorithmConfig is AlgorithmConfig
+    with pytest.raises(ValueError, match="unknown Config fields: method"):
+        AlgorithmConfig().replace(method="paper")
+
+
 def test_fields_not_in_the_paper_say_so():
-    """Every default that is not the paper's carries "Not in the paper" (or "ours") in its docstring."""
-    tree = ast.parse(inspect.getsource(config_module))
-    cls = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Config")
-    docs = {}
-    for i, node in enumerate(cls.body[:-1]):
-        if isinstance(node, ast.AnnAssign) and isinstance(cls.body[i + 1], ast.Expr):
-            docs[node.target.id] = cls.body[i + 1].value.value
+    """Every default that is not the paper's carries "Not in the paper" in its docstring, and every
+    setting of our methods names the method it belongs to."""
+    docs = _all_field_docs()
     for name in ("observe_initial", "observe_steps", "region_seed", "behaviours", "learning_starts",
                  "ou_theta", "ou_sigma", "init_low", "start_burn_in", "td_target_clip", "eval_starts",
                  "final_eval_starts", "eval_grid"):
         assert "not in the paper" in docs[name].lower(), name
+    ours = set(_field_docs(methods_module, "Config")) - {"method"}
+    assert ours
+    for name in ours:
+        assert "bias-removal" in docs[name], name
 
 
 BAD_VALUES = [
@@ -115,9 +145,12 @@ def test_to_dict_writes_inf_as_text():
     assert Config().to_dict()["p"] == 1
 
 
-def test_from_dict_ignores_unknown_keys_and_validates():
+def test_from_dict_names_unknown_keys_like_replace_and_validates():
     data = Config().to_dict()
     data["something_new"] = 3
+    with pytest.raises(ValueError, match="unknown Config fields: something_new"):
+        Config.from_dict(data)
+    del data["something_new"]
     assert Config.from_dict(data) == Config()
     data["gamma"] = 2.0
     with pytest.raises(ValueError, match="gamma"):
@@ -130,7 +163,32 @@ def test_fingerprint_distinguishes_configs():
 
 
 def test_methods_listed():
-    assert "paper" in METHODS and all(isinstance(v, str) and v for v in METHODS.values())
+    assert list(METHODS) == ["paper", "bias-removal"]
+    for name, method in METHODS.items():
+        assert isinstance(method, Method) and method.name == name
+        assert isinstance(method.description, str) and method.description
+        assert callable(method.run) and issubclass(method.result_type, TrainingResult)
+        assert METHOD_SETTINGS[name] == dict(method.settings)
+        config = Config.for_method(name)
+        assert config.method == name
+        for key, value in method.settings.items():
+            assert getattr(config, key) == value, (name, key)
+    assert METHODS["paper"].settings == {} and METHODS["paper"].result_type is TrainingResult
+    from chaos_naf.paper.algorithm import train as algorithm_1
+
+    assert METHODS["paper"].run is algorithm_1
+
+
+def test_for_method_applies_overrides_after_the_settings():
+    config = Config.for_method("bias-removal", behaviours=7, ou_sigma=0.3)
+    assert (config.behaviours, config.ou_sigma, config.td_target_clip) == (7, 0.3, 0.0)
+    with pytest.raises(ValueError, match="method must be one of paper, bias-removal; got 'nope'"):
+        Config.for_method("nope")
+
+
+def test_train_needs_a_config_of_the_methods():
+    with pytest.raises(ValueError, match="chaos_naf.Config"):
+        chaos_naf.train(AlgorithmConfig(), [0])
 
 
 @pytest.mark.parametrize("changes, name", [
@@ -144,3 +202,11 @@ def test_methods_listed():
 def test_more_bad_values_are_named(changes, name):
     with pytest.raises(ValueError, match=name):
         Config(**changes)
+
+
+def test_algorithm_config_reads_a_methods_dict_and_ignores_the_methods_fields():
+    config = Config.for_method("bias-removal", p=np.inf)
+    algorithm = AlgorithmConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert type(algorithm) is AlgorithmConfig
+    for f in dataclasses.fields(AlgorithmConfig):
+        assert getattr(algorithm, f.name) == getattr(config, f.name), f.name

@@ -1,4 +1,5 @@
-"""The controller file: same policy as the trained network, a safe and strict file format."""
+"""The controller file (chaos_naf.paper.controller): same policy as the trained network, a control
+law of the closed-loop engine, a safe and strict file format."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,11 +11,11 @@ import pytest
 import torch
 
 import chaos_naf
-from chaos_naf.controller import FORMAT, FORMAT_VERSION, Controller, ControllerFileError, simulate
-from chaos_naf.evaluate import grid_over_region
-from chaos_naf.region import BoxRegion
-from chaos_naf.systems import GumowskiMira
-from chaos_naf.trainer import train
+from chaos_naf.paper.algorithm import train
+from chaos_naf.paper.controller import FORMAT, FORMAT_VERSION, Controller, ControllerFileError
+from chaos_naf.paper.evaluation import ControlLaw, closed_loop, grid_over_region, simulate
+from chaos_naf.paper.region import BoxRegion
+from chaos_naf.paper.systems import GumowskiMira
 
 
 @pytest.fixture(scope="module")
@@ -215,3 +216,18 @@ def test_simulate_shapes_and_closed_loop(result):
     batch, batch_inputs = simulate(controller, system, np.array([[0.2, 1.8], [1.0, 0.0]]), 5)
     assert batch.shape == (6, 2, 2) and batch_inputs.shape == (5, 2, 1)
     np.testing.assert_allclose(batch[:, 0], trajectory[:6])
+
+
+def test_a_controller_is_the_greedy_policy_of_its_learner_in_the_closed_loop(result):
+    """The file's policy in the engine is the learner's greedy loop (u = mu(s) in D, 0 outside) up
+    to float32 rounding of the forward pass; both are stateless control laws."""
+    controller = Controller.from_training(result, 1)
+    assert isinstance(controller, ControlLaw) and not controller.stateful
+    assert (controller.state_dim, controller.input_dim) == (2, 1)
+    system, region = result.task.system, result.task.region
+    x0 = _states(region, 16, seed=3)
+    loop = closed_loop(system, controller, x0, 1, record=True)
+    s, inside = region.phi(x0)
+    mu = result.network.act(np.stack([np.zeros_like(s), s]))[1]
+    np.testing.assert_allclose(loop.inputs[0], np.where(inside[:, None], mu, 0.0), rtol=0, atol=1e-5)
+    controller.reset(x0)   # stateless: nothing to forget

@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import chaos_naf
-from chaos_naf.env import ENV_ID, GumowskiMiraEnv
+from chaos_naf.paper.env import ENV_ID, GumowskiMiraEnv
 
 FIXED_POINT = [1.0, 0.0]
 
@@ -39,6 +39,18 @@ def test_registration_is_idempotent():
     importlib.reload(chaos_naf)
     chaos_naf._register_env()
     assert ENV_ID in gymnasium.registry
+    assert gymnasium.spec(ENV_ID).entry_point == "chaos_naf.paper.env:GumowskiMiraEnv"
+    assert chaos_naf.GumowskiMiraEnv is GumowskiMiraEnv
+
+
+def test_the_papers_own_configuration_is_enough(tiny_config, tiny_task):
+    """The environment is the paper's task: Algorithm 1's configuration, without our methods' fields."""
+    from chaos_naf.paper.config import AlgorithmConfig
+
+    fields = {name: getattr(tiny_config, name) for name in ("steps_per_behaviour", "q", "m1", "m2")}
+    env = GumowskiMiraEnv(AlgorithmConfig(**fields), task=tiny_task)
+    observation, info = env.reset(seed=3)
+    assert env.observation_space.contains(observation) and info["inside"]
 
 
 def test_spaces(env, tiny_task):

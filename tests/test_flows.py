@@ -1,13 +1,13 @@
-"""The Rössler flow's controlled return map (chaos_naf.flows): ours, not the paper's."""
+"""The Rössler flow's controlled return map (chaos_naf.ours.flows): ours, not the paper's."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from chaos_naf.config import Config
-from chaos_naf.flows import RosslerReturnMap
-from chaos_naf.task import make_task
-from chaos_naf.trainer import train
+from chaos_naf import Config
+from chaos_naf.ours.flows import RosslerReturnMap
+from chaos_naf.paper.algorithm import train
+from chaos_naf.paper.task import make_task
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +82,8 @@ def test_the_input_moves_the_crossing(rossler, fixed_point):
 @pytest.mark.parametrize("kwargs, message", [
     (dict(a=float("nan")), "a must be a finite number"),
     (dict(c="5.7"), "c must be a finite number"),
-    (dict(rtol=0.0), "rtol must be positive; got 0.0"),
-    (dict(atol=-1e-9), "atol must be positive"),
+    (dict(rtol=0.0), "rtol must be a number > 0; got 0.0"),
+    (dict(atol=-1e-9), "atol must be a number > 0; got -1e-09"),
     (dict(method="LSODA"), "method must be one of RK23, RK45, DOP853; got 'LSODA'"),
     (dict(integration_chunk=float("inf")), "integration_chunk must be a finite number"),
 ])
@@ -103,7 +103,7 @@ def test_bad_inputs_raise(rossler):
         rossler.return_trajectory([-5.0, 0.0, 0.02])
     with pytest.raises(ValueError, match="points must be an integer >= 2; got 1"):
         rossler.return_trajectory([-5.0, 0.02], points=1)
-    with pytest.raises(ValueError, match="h must be positive"):
+    with pytest.raises(ValueError, match="h must be a number > 0; got 0.0"):
         rossler.jacobian([-5.0, 0.02], h=0.0)
 
 

@@ -1,15 +1,15 @@
-"""The Hénon and logistic maps (issue 5): ground truth, region estimation and the unchanged pipeline."""
+"""The Hénon and logistic maps and the rescaled plant (chaos_naf.ours.maps; issue 5): ground truth,
+region estimation and the unchanged pipeline."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from chaos_naf.config import Config
-from chaos_naf.region import estimate_fixed_points
-from chaos_naf.cache import cache_key
-from chaos_naf.systems import Henon, Logistic, Rescaled
-from chaos_naf.task import make_task
-from chaos_naf.trainer import train
+from chaos_naf import Config, train
+from chaos_naf.ours.maps import Henon, Logistic, Rescaled
+from chaos_naf.paper.region import estimate_fixed_points
+from chaos_naf.paper.task import make_task
+from chaos_naf.runs.cache import cache_key
 
 from conftest import TINY
 
@@ -162,7 +162,7 @@ def test_rescaled_plant_is_the_same_plant_in_other_units():
 def test_rescaled_parameters_name_the_plant_and_the_units():
     """They are part of the training cache's key: other units or another plant, another key."""
     parameters = Rescaled(Logistic(r=3.7), center=[0.7], scale=0.05).parameters()
-    assert parameters == {"plant": "chaos_naf.systems.Logistic", "plant_r": 3.7, "plant_input_gain": 0.02,
+    assert parameters == {"plant": "chaos_naf.ours.maps.Logistic", "plant_r": 3.7, "plant_input_gain": 0.02,
                           "center": [0.7], "scale": 0.05}
     config = tiny_config(LOGISTIC_SETTINGS)
     keys = {cache_key(config, [0], Rescaled(Logistic(), [0.7], scale)) for scale in (0.05, 0.1)}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from chaos_naf.network import NAFEnsemble, tril_size
+from chaos_naf.paper.network import NAFEnsemble, tril_size
 
 
 def gens(*seeds):

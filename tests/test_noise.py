@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chaos_naf.noise import ou_paths
+from chaos_naf.paper.noise import ou_paths
 
 
 def gens(*seeds):

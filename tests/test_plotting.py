@@ -1,4 +1,5 @@
-"""Quick checks of chaos_naf.plotting: every helper returns a Figure; the interval is the t-interval."""
+"""Quick checks of chaos_naf.runs.plotting (every helper returns a Figure) and of the intervals and
+outcome criteria it draws on (chaos_naf.runs.outcomes: the t-interval, the Wilson interval)."""
 import math
 
 import matplotlib
@@ -10,9 +11,9 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from chaos_naf import plotting  # noqa: E402
-from chaos_naf.network import NAFEnsemble  # noqa: E402
-from chaos_naf.region import BoxRegion  # noqa: E402
+from chaos_naf.paper.network import NAFEnsemble  # noqa: E402
+from chaos_naf.paper.region import BoxRegion  # noqa: E402
+from chaos_naf.runs import outcomes, plotting  # noqa: E402
 
 REGION = BoxRegion.around([0.994, 0.001], 1.0)
 
@@ -25,7 +26,7 @@ def _close_figures():
 
 def test_mean_confidence_interval_matches_hand_computation():
     values = np.array([1.0, 2.0, 4.0, 7.0])
-    mean, low, high = plotting.mean_confidence_interval(values, confidence=0.99)
+    mean, low, high = outcomes.mean_confidence_interval(values, confidence=0.99)
     n = 4
     hand_mean = 3.5
     hand_sd = math.sqrt(((1 - 3.5) ** 2 + (2 - 3.5) ** 2 + (4 - 3.5) ** 2 + (7 - 3.5) ** 2) / (n - 1))
@@ -40,19 +41,19 @@ def test_mean_confidence_interval_ignores_nan_and_follows_axis():
     curves = np.array([[1.0, 2.0, 4.0, 7.0, np.nan],
                        [np.nan, np.nan, np.nan, np.nan, 5.0],
                        [np.nan] * 5])
-    mean, low, high = plotting.mean_confidence_interval(curves, 0.99, axis=1)
-    ref_mean, ref_low, ref_high = plotting.mean_confidence_interval(curves[0, :4], 0.99)
+    mean, low, high = outcomes.mean_confidence_interval(curves, 0.99, axis=1)
+    ref_mean, ref_low, ref_high = outcomes.mean_confidence_interval(curves[0, :4], 0.99)
     assert mean[0] == pytest.approx(ref_mean) and low[0] == pytest.approx(ref_low)
     assert high[0] == pytest.approx(ref_high)
     assert mean[1] == 5.0 and np.isnan(low[1]) and np.isnan(high[1])  # one value: no interval
     assert np.isnan(mean[2]) and np.isnan(low[2])                      # none: no mean
-    mean0, _, _ = plotting.mean_confidence_interval(curves.T, 0.99, axis=0)
+    mean0, _, _ = outcomes.mean_confidence_interval(curves.T, 0.99, axis=0)
     np.testing.assert_allclose(mean0, mean, equal_nan=True)
 
 
 def test_mean_confidence_interval_rejects_bad_confidence():
     with pytest.raises(ValueError, match="confidence"):
-        plotting.mean_confidence_interval([1.0, 2.0], confidence=1.5)
+        outcomes.mean_confidence_interval([1.0, 2.0], confidence=1.5)
 
 
 def test_plot_attractor_and_region_return_figures():
@@ -76,10 +77,11 @@ def test_plot_learning_curve_returns_figure_with_nan():
 
 
 def test_plot_time_response_returns_figure():
-    trajectory = np.random.default_rng(2).normal(size=(21, 1, 1, 2))  # rollout's (K+1, E, B, n)
-    inputs = np.zeros((20, 1, 1, 1))
+    trajectory = np.random.default_rng(2).normal(size=(21, 1, 2))  # closed_loop's (K+1, N, n) for one start
+    inputs = np.zeros((20, 1, 1))
     fig = plotting.plot_time_response(trajectory, inputs, region=REGION)
     assert isinstance(fig, Figure) and len(fig.axes) == 3
+    assert isinstance(plotting.plot_time_response(trajectory[:, None], inputs[:, None]), Figure)  # (K+1, 1, 1, n)
     with pytest.raises(ValueError, match="do not fit"):
         plotting.plot_time_response(trajectory, np.zeros((5, 1)))
     with pytest.raises(ValueError, match="several series"):
@@ -104,7 +106,7 @@ def test_plot_control_map_accepts_functions_and_networks():
     grid = np.stack(np.meshgrid(np.linspace(-1, 1, 11), np.linspace(-1, 1, 11), indexing="xy"), -1)
     expected = network.act(np.broadcast_to(grid.reshape(-1, 2), (2, 121, 2)))[1, :, 0].reshape(11, 11)
     np.testing.assert_allclose(image, expected, rtol=1e-6)
-    from chaos_naf.controller import Controller
+    from chaos_naf.paper.controller import Controller
 
     weights = [t.detach()[1].numpy() for t in network.params]   # learner 1: W (in, out), b (1, out)
     single = [w if i % 2 == 0 else w.ravel() for i, w in enumerate(weights)]
@@ -116,11 +118,37 @@ def test_plot_control_map_accepts_functions_and_networks():
 
 
 def test_share_interval_is_wilson_and_stays_in_the_unit_interval():
-    share, low, high = plotting.share_confidence_interval([True] * 20, 0.99)
+    share, low, high = outcomes.share_confidence_interval([True] * 20, 0.99)
     assert share == 1.0 and high == 1.0 and 0.7 < low < 0.8     # Wilson: 20/20 -> [0.751, 1]
-    share, low, high = plotting.share_confidence_interval([True] * 50 + [False] * 50, 0.95)
+    share, low, high = outcomes.share_confidence_interval([True] * 50 + [False] * 50, 0.95)
     assert share == 0.5 and low == pytest.approx(0.4038, abs=1e-3) and high == pytest.approx(0.5962, abs=1e-3)
     with pytest.raises(ValueError, match="confidence"):
-        plotting.share_confidence_interval([True], confidence=0.0)
+        outcomes.share_confidence_interval([True], confidence=0.0)
     with pytest.raises(ValueError, match="at least one"):
-        plotting.share_confidence_interval([])
+        outcomes.share_confidence_interval([])
+
+
+def test_outcome_criteria_by_hand():
+    final = {"capture_fraction": np.array([0.9, 0.89, 1.0, 1.0, 0.95]),
+             "final_distance_to_true_fixed_point": np.array([5e-4, 5e-4, 2e-3, 5e-4, np.nan]),
+             "steady_abs_u": np.array([5e-4, 5e-4, 5e-4, 2e-3, 5e-4])}
+    assert outcomes.CAPTURE_SHARE == 0.9 and outcomes.PRECISION == 1e-3
+    np.testing.assert_array_equal(outcomes.captures(final), [True, False, True, True, True])
+    np.testing.assert_array_equal(outcomes.precise(final), [True, False, False, False, False])  # NaN: not precise
+    np.testing.assert_array_equal(outcomes.precise(final, precision=3e-3), [True, False, True, True, False])
+
+
+def test_precise_from_the_reference_start_by_hand():
+    from chaos_naf.ours.maps import Henon
+    from chaos_naf.paper.systems import GumowskiMira
+
+    final = {"paper_start_final_state": np.array([[1.0005, 0.0], [1.0, 0.002], [1e-4, 0.0]]),
+             "paper_start_final_input": np.array([[1e-4], [0.0], [-2e-3]])}
+    np.testing.assert_array_equal(outcomes.precise_from_reference_start(final, GumowskiMira()), [True, False, False])
+
+    class Unknown(Henon):
+        def true_fixed_points(self):
+            raise NotImplementedError
+
+    with pytest.raises(ValueError, match="does not know its fixed points"):
+        outcomes.precise_from_reference_start(final, Unknown())

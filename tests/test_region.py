@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chaos_naf.region import (BoxRegion, cluster_states, collect_near_fixed_states,
+from chaos_naf.paper.region import (BoxRegion, cluster_states, collect_near_fixed_states,
                               estimate_fixed_points)
-from chaos_naf.systems import ControlledMap, GumowskiMira
+from chaos_naf.paper.systems import ControlledMap, GumowskiMira
 
 from conftest import PAPER_ESTIMATE, TRUE_FIXED_POINT
 
@@ -138,7 +138,7 @@ def test_nearest_cluster():
     rng = np.random.default_rng(1)
     samples = np.concatenate([rng.normal([1, 0], 0.01, (30, 2)), rng.normal([0, 0], 0.01, (10, 2))])
     labels, means, sizes = cluster_states(samples, 0.3)
-    from chaos_naf.region import RegionEstimate
+    from chaos_naf.paper.region import RegionEstimate
     est = RegionEstimate(samples, labels, means, sizes, 0)
     assert np.abs(est.nearest_cluster([0.1, 0.1]) - [0, 0]).max() < 0.02
     assert np.abs(est.fixed_point - [1, 0]).max() < 0.02

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chaos_naf.reward import QuadraticReward
+from chaos_naf.paper.reward import QuadraticReward
 
 
 @pytest.fixture

@@ -1,18 +1,20 @@
-"""Perturbed closed loops (drift, observation noise, saturation) and re-learning on a changed plant."""
+"""Perturbed closed loops (chaos_naf.ours.robustness: drift, observation noise, saturation) and
+re-learning on a changed plant (chaos_naf.ours.relearning, cached by chaos_naf.runs.cache)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from chaos_naf.baselines import (ControllerBank, DelayedFeedbackController, OGYController, closed_loop, dlqr_gain,
-                                 linearize)
-from chaos_naf.config import Config
-from chaos_naf.controller import Controller
-from chaos_naf.region import BoxRegion
-from chaos_naf.relearning import relearn
-from chaos_naf.robustness import NoisyObservation, SaturatedInput, drifted_map, perturbed_closed_loop
-from chaos_naf.systems import ControlledMap, GumowskiMira
-from chaos_naf.trainer import train
+from chaos_naf import Config, train
+from chaos_naf.ours.bank import ControllerBank
+from chaos_naf.ours.baselines import DelayedFeedbackController, OGYController, dlqr_gain, linearize
+from chaos_naf.ours.relearning import relearn
+from chaos_naf.ours.robustness import NoisyObservation, SaturatedInput, drifted_map, perturbed_closed_loop
+from chaos_naf.paper.controller import Controller
+from chaos_naf.paper.evaluation import ControlLaw, SelectableControlLaw, closed_loop
+from chaos_naf.paper.region import BoxRegion
+from chaos_naf.paper.systems import ControlledMap, GumowskiMira
+from chaos_naf.runs.cache import cached_relearn
 
 from conftest import TINY
 
@@ -41,6 +43,9 @@ class RecordingController:
 
     def __init__(self, k=5.0):
         self.k, self.seen = k, []
+
+    def reset(self, x0):
+        pass
 
     def __call__(self, x):
         self.seen.append(np.array(x, copy=True))
@@ -72,8 +77,9 @@ def starts(count=12, seed=0):
     return TARGET + np.random.default_rng(seed).uniform(-0.3, 0.3, (count, 2))
 
 
-def assert_same(a: dict, b: dict):
-    assert a.keys() == b.keys()
+def assert_same(a, b):
+    """Two closed loops (or dicts of their arrays) that measured the same, bitwise."""
+    assert set(a) == set(b)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
@@ -108,6 +114,15 @@ def test_saturation_bounds_every_input_the_plant_receives(gm, u_max):
     assert np.abs(inputs).max() <= u_max and np.isclose(np.abs(inputs).max(), u_max)  # it did saturate
     assert np.all(out["final_abs_u"] <= u_max)
     assert np.all(out["effort"] <= 200 * u_max + 1e-12)
+
+
+def test_the_wrappers_are_control_laws(ogy, naf):
+    noisy = NoisyObservation(ogy, 1e-3, np.random.default_rng(0))
+    for law, stateful in ((SaturatedInput(ogy, 1.0), False), (noisy, True),
+                          (SaturatedInput(DelayedFeedbackController([4.0, 2.0], REGION), 1.0), True)):
+        assert isinstance(law, ControlLaw) and law.stateful is stateful
+        assert (law.state_dim, law.input_dim) == (2, 1)
+    assert isinstance(SaturatedInput(ControllerBank([naf]), 1.0), SelectableControlLaw)
 
 
 def test_saturated_bank_select_is_the_clipped_rows(naf):
@@ -196,15 +211,17 @@ def tiny_runs():
 def test_relearn_stages_cache_and_stage_zero(tiny_runs, tmp_path):
     for method, result in tiny_runs.items():
         plant = drifted_map(result.task.system, 0.05, 0.05)
-        stages = relearn(result, [2, 0], plant, 2, seed_offset=1000, cache_dir=tmp_path)
+        stages = cached_relearn(result, [2, 0], plant, 2, seed_offset=1000, cache_dir=tmp_path)
         assert [s.behaviours for s in stages] == [0, 1, 2]
         assert all(len(s.controllers) == 2 for s in stages)
-        again = relearn(result, [2, 0], plant, 2, seed_offset=1000, cache_dir=tmp_path)  # from the cache
+        again = cached_relearn(result, [2, 0], plant, 2, seed_offset=1000, cache_dir=tmp_path)  # from the cache
+        uncached = relearn(result, [2, 0], plant, 2, seed_offset=1000)                         # computed again
         x = np.array([[1.0, 0.0], [0.8, 0.3]])
-        for a, b in zip(stages, again):
-            assert a.region == b.region
-            for ca, cb in zip(a.controllers, b.controllers):
+        for a, b, c in zip(stages, again, uncached):
+            assert a.region == b.region == c.region
+            for ca, cb, cc in zip(a.controllers, b.controllers, c.controllers):
                 np.testing.assert_array_equal(ca.inputs(x), cb.inputs(x))
+                np.testing.assert_array_equal(ca.inputs(x), cc.inputs(x))
         # stage 0 holds the trained weights of the selected rows, in order
         s = np.array([[0.01, -0.02]])
         trained = Controller.from_training(result, 2)
@@ -217,10 +234,12 @@ def test_relearn_stages_cache_and_stage_zero(tiny_runs, tmp_path):
 def test_relearn_rejects_bad_arguments(tiny_runs):
     result = tiny_runs["paper"]
     with pytest.raises(ValueError, match="rows"):
-        relearn(result, [0, 0], result.task.system, 1, seed_offset=1, cache_dir=None)
+        relearn(result, [0, 0], result.task.system, 1, seed_offset=1)
     with pytest.raises(ValueError, match="rows"):
-        relearn(result, [3], result.task.system, 1, seed_offset=1, cache_dir=None)
+        relearn(result, [3], result.task.system, 1, seed_offset=1)
     with pytest.raises(ValueError, match="behaviours"):
-        relearn(result, [0], result.task.system, 0, seed_offset=1, cache_dir=None)
+        relearn(result, [0], result.task.system, 0, seed_offset=1)
     with pytest.raises(ValueError, match="input gain"):
-        relearn(result, [0], GumowskiMira(input_gain=0.2), 1, seed_offset=1, cache_dir=None)
+        relearn(result, [0], GumowskiMira(input_gain=0.2), 1, seed_offset=1)
+    with pytest.raises(ValueError, match="rows"):
+        cached_relearn(result, [0, 0], result.task.system, 1, seed_offset=1, cache_dir=None)

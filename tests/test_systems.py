@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chaos_naf.systems import GumowskiMira
+from chaos_naf.paper.systems import GumowskiMira
 
 
 def f1_paper(x, eta=-0.8):
@@ -168,7 +168,7 @@ def test_uncontrolled_orbit_is_chaotic_and_bounded(gm):
 
 
 def test_only_the_papers_map_carries_the_fig7_start():
-    from chaos_naf.systems import Henon, Logistic
+    from chaos_naf.ours.maps import Henon, Logistic
 
     np.testing.assert_array_equal(GumowskiMira().reference_start, [0.2, 1.8])
     assert not GumowskiMira.reference_start.flags.writeable

@@ -12,6 +12,8 @@ module                 what
 ``flows``              the Rössler flow through its Poincaré map
 ``robustness``         drift, observation noise, input saturation
 ``relearning``         learners that keep learning on a changed plant
+``systems_registry``   every map by name, with the settings the book trains it with
+``sb3``                Stable-Baselines3's TD3 and SAC on the same task, for comparison
 =====================  ================================================================
 
 Modules here import :mod:`chaos_naf.paper`, never :mod:`chaos_naf.runs`.

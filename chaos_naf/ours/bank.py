@@ -12,10 +12,11 @@ from typing import Sequence
 import numpy as np
 
 from ..paper.controller import Controller
-from ..paper.evaluation import closed_loop, inputs_of
+from ..paper.evaluation import inputs_of
 from ..paper.network import numpy_policy
 from ..paper.validation import check_states
 from .baselines import DelayedFeedbackController, OGYController
+from .robustness import perturbed_closed_loop
 
 __all__ = ["ControllerBank", "bank_over_starts"]
 
@@ -65,9 +66,11 @@ class ControllerBank:
             shapes = {tuple(p.shape for p in c.params) for c in self.controllers}
             regions = {c.region for c in self.controllers}
             scales = {c.mu_scale for c in self.controllers}
-            if len(shapes) == 1 and len(regions) == 1 and len(scales) == 1:
+            precisions = {c.precision for c in self.controllers}
+            if len(shapes) == 1 and len(regions) == 1 and len(scales) == 1 and len(precisions) == 1:
                 self._kind = "naf"
-                params = [c.params for c in self.controllers]
+                self._dtype = np.float32 if first.precision == "float32" else np.float64
+                params = [[p.astype(self._dtype) for p in c.params] for c in self.controllers]
                 layers = len(params[0]) // 2
                 self._params = ([np.stack([p[2 * l] for p in params]) for l in range(layers)],
                                 [np.stack([p[2 * l + 1] for p in params]) for l in range(layers)],
@@ -126,7 +129,7 @@ class ControllerBank:
                     slot[group] = np.arange(len(group))
                     rows = np.flatnonzero(row_level == lv)
                     where = (slot[e[rows]], rank[rows])
-                    h = np.zeros((len(group), max(2, int(counts[group].max())), n), dtype=np.float32)
+                    h = np.zeros((len(group), max(2, int(counts[group].max())), n), dtype=self._dtype)
                     h[where] = s[idx[rows]]
                     if len(group) == E:
                         layers, offset = list(zip(weights, stacked_biases)), bias
@@ -204,13 +207,20 @@ class ControllerBank:
 
 
 def bank_over_starts(system, controllers: Sequence, starts, steps: int, *, target, tolerance: float = 1e-3,
-                     settle_window: int | None = None, settle_tol: float = 1e-7) -> dict:
+                     settle_window: int | None = None, settle_tol: float = 1e-7, noise_sigma: float = 0.0,
+                     rng: np.random.Generator | None = None, u_max: float | None = None) -> dict:
     """Every controller of ``controllers`` from the same starts (B, n), in one batched
     :func:`~chaos_naf.paper.evaluation.closed_loop` of a :class:`ControllerBank`: the loop's
     measurements as arrays (members, B, ...). ``settle_window`` is used only where every member is
-    stateless (a delayed-feedback member runs every step)."""
+    stateless (a delayed-feedback member runs every step) and there is no observation noise.
+
+    ``noise_sigma`` (with ``rng``) and ``u_max`` perturb the loop of the whole bank as
+    :func:`~chaos_naf.ours.robustness.perturbed_closed_loop` does (one noise draw per row of the
+    E·B rows and step); with their defaults the loop is ``closed_loop`` itself."""
     bank = ControllerBank(controllers)
     starts = np.asarray(starts, dtype=float)
-    loop = closed_loop(system, bank, np.tile(starts, (len(bank), 1)), steps, target=target, tolerance=tolerance,
-                       settle_window=None if bank.stateful else settle_window, settle_tol=settle_tol)
+    window = None if bank.stateful or noise_sigma > 0 else settle_window
+    loop = perturbed_closed_loop(system, bank, np.tile(starts, (len(bank), 1)), steps, target=target,
+                                 noise_sigma=noise_sigma, rng=rng, u_max=u_max, tolerance=tolerance,
+                                 settle_window=window, settle_tol=settle_tol)
     return {key: value.reshape(len(bank), len(starts), *value.shape[1:]) for key, value in loop.items()}

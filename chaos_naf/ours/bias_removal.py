@@ -35,7 +35,8 @@ from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
 from ..paper.task import make_task
 from .restarts import CaptureCheckRestarts
 
-__all__ = ["ProbeResult", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
+__all__ = ["ProbeResult", "CurveFit", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
+           "fit_forced_equilibria", "certified_distance",
            "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE", "BiasRemovalResult",
            "biased_act", "train_bias_removal"]
 
@@ -61,6 +62,16 @@ class BiasRemovalResult(TrainingResult):
     #: capture fraction of the learned policy mu(s) itself (no bias removed) after the first training,
     #: from the ``final_eval_starts`` starts: what NAF learning alone achieved
     first_attempt_policy_capture: np.ndarray | None = None
+    #: float64 probes only: (E, stages, n) the estimate after every probe stage (NaN: none yet), the
+    #: last one repeated for the stages a learner did not need
+    probe_estimates: np.ndarray | None = None
+    #: float64 probes only: (E,) jackknife standard error of the final estimate (state units)
+    fixed_point_noise: np.ndarray | None = None
+    #: float64 probes only: (E,) curvature |u*''|/2 and slope |u*'| of the fitted forced-equilibrium curve
+    curve_curvature: np.ndarray | None = None
+    curve_slope: np.ndarray | None = None
+    #: (E,) the self-check's certified bound on the distance of its settled states to the fixed point
+    certified_distance: np.ndarray | None = None
 
     def __post_init__(self):
         super().__post_init__()
@@ -77,6 +88,11 @@ class BiasRemovalResult(TrainingResult):
         base["final"] = dict(stage.final)
         return cls(**{**base, **values})
 
+    @property
+    def controller_precision(self) -> str:
+        """The precision of the bias-removed controller: the probes' (``config.probe_precision``)."""
+        return self.config.probe_precision
+
     def learner_record(self, i: int) -> dict:
         record = super().learner_record(i)
         record.update(attempts=int(self.attempts[i]), restarts=int(self.restarts[i]))
@@ -84,16 +100,21 @@ class BiasRemovalResult(TrainingResult):
             record["self_check_passed"] = bool(self.self_check_passed[i])
         if self.fixed_point_estimates is not None:
             record["fixed_point_estimate"] = np.asarray(self.fixed_point_estimates[i], dtype=float).tolist()
+        if self.certified_distance is not None:
+            record["certified_distance"] = float(self.certified_distance[i])
+        if self.fixed_point_noise is not None:
+            record["fixed_point_noise"] = float(self.fixed_point_noise[i])
         if self.first_attempt_policy_capture is not None:
             record["first_training_policy_capture"] = float(self.first_attempt_policy_capture[i])
             record["first_training_controller_capture"] = float(self.first_attempt_capture[i])
         return record
 
 
-def biased_act(network, bias: np.ndarray):
-    """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n)."""
+def biased_act(network, bias: np.ndarray, precision: str = "float32"):
+    """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n),
+    the network evaluated in ``precision``."""
     def act(s):
-        mu = network.act(s)
+        mu = network.act(s, precision)
         return mu - (bias if mu.ndim == 2 else bias[:, None, :])
     return act
 
@@ -107,15 +128,16 @@ class ProbeResult(NamedTuple):
 
 
 def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, steps: int,
-                         tolerance: float = 1e-6) -> ProbeResult:
+                         tolerance: float = 1e-6, precision: str = "float32") -> ProbeResult:
     """Run ``u = mu(s) - shift[i, j]`` for every learner i and probe j (``shift`` of shape
-    (E, J, m)) from the states ``start`` (E, n); a run has settled when its last step moved less
-    than ``tolerance`` (infinity norm) and it ended inside D. The recorded input is the one the
-    plant received, so each settled pair satisfies ``F(x*, u*) = x*``."""
+    (E, J, m)) from the states ``start`` (E, n), the network evaluated in ``precision``; a run has
+    settled when its last step moved less than ``tolerance`` (infinity norm) and it ended inside D.
+    The recorded input is the one the plant received, so each settled pair satisfies
+    ``F(x*, u*) = x*``."""
     system, region, _, _ = task
     E, J, _ = shift.shape
     n, m = system.state_dim, system.input_dim
-    policy = GreedyPolicy(lambda s: network.act(s) - shift, region, E, m)
+    policy = GreedyPolicy(lambda s: network.act(s, precision) - shift, region, E, m)
     x = np.broadcast_to(start[:, None, :], (E, J, n)).reshape(E * J, n)
     if steps > 1:
         x = closed_loop(system, policy, x, steps - 1).final_state
@@ -126,9 +148,18 @@ def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, st
     return ProbeResult(final_state, after.final_input.reshape(E, J, m), settled)
 
 
-def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarray | None:
-    """Step 2 for one learner: the state on the fitted curve of forced equilibria where the input
-    vanishes. ``states`` (J, n), ``inputs`` (J, 1) of settled probes; None with fewer than 3."""
+class CurveFit(NamedTuple):
+    """What :func:`fit_forced_equilibria` found for one learner."""
+
+    point: np.ndarray     #: (n,) the estimate of the fixed point: the forced equilibrium that needs no input
+    noise: float          #: jackknife standard error of ``point`` (inf with fewer than 4 settled probes)
+    curvature: float      #: |d²u*/dt²| / 2 along the curve, t in state units (input per state unit²)
+    slope: float          #: |du*/dt| at the estimate (input per state unit)
+    touching: bool        #: the fitted u*(t) only touches zero (a degenerate fixed point): the vertex
+
+
+def _fit_curve(states: np.ndarray, inputs: np.ndarray, noise_aware: bool):
+    """The fit of step 2: ``(point, curvature, touching)`` or None (see :func:`fit_forced_equilibria`)."""
     if len(states) < 3:
         return None
     centre = states.mean(axis=0)
@@ -147,15 +178,60 @@ def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarr
             coordinate_fits = [np.polyfit(t, states[:, i], 2) for i in range(states.shape[1])]
         except np.exceptions.RankWarning:
             return None
-    candidates = [r.real for r in np.roots(u_fit) if abs(r.imag) < 1e-12]
-    candidates = [r for r in candidates if t.min() - 1.0 <= r <= t.max() + 1.0]
-    if not candidates and u_fit[0] != 0:
-        candidates = [-u_fit[1] / (2 * u_fit[0])]               # the parabola only touches zero
+    touching = False
+    if noise_aware and u_fit[0] != 0:
+        # Where the parabola's lowest value is within the fit's own noise of zero, its two roots
+        # are an artefact of that noise (they lie sqrt(noise / curvature) either side of the
+        # vertex): the curve touches zero, and the vertex is the estimate.
+        residual = inputs[:, 0] - np.polyval(u_fit, t)
+        dof = len(t) - 3
+        sigma = np.sqrt(residual @ residual / dof) if dof > 0 else 0.0
+        floor = 8 * np.finfo(float).eps * np.abs(inputs[:, 0]).max()
+        vertex = -u_fit[1] / (2 * u_fit[0])
+        touching = abs(np.polyval(u_fit, vertex)) <= 3 * sigma + floor
+    if touching:
+        candidates = [vertex]
+    else:
+        candidates = [r.real for r in np.roots(u_fit) if abs(r.imag) < 1e-12]
+        candidates = [r for r in candidates if t.min() - 1.0 <= r <= t.max() + 1.0]
+        if not candidates and u_fit[0] != 0:
+            candidates = [-u_fit[1] / (2 * u_fit[0])]               # the parabola only touches zero
+            touching = True
     if not candidates:
         return None
     nearest = t[np.argmin(np.abs(inputs[:, 0]))]
     t_star = min(candidates, key=lambda r: abs(r - nearest))
-    return np.array([np.polyval(fit, t_star) for fit in coordinate_fits])
+    point = np.array([np.polyval(fit, t_star) for fit in coordinate_fits])
+    slope = abs(float(np.polyval(np.polyder(u_fit), t_star))) / span
+    return point, abs(float(u_fit[0])) / span ** 2, slope, bool(touching)
+
+
+def fixed_point_from_settled(states: np.ndarray, inputs: np.ndarray) -> np.ndarray | None:
+    """Step 2 for one learner: the state on the fitted curve of forced equilibria where the input
+    vanishes. ``states`` (J, n), ``inputs`` (J, 1) of settled probes; None with fewer than 3.
+    This is the float32 method's fit: a root of the fitted u*(t) where it has one."""
+    fit = _fit_curve(states, inputs, noise_aware=False)
+    return None if fit is None else fit[0]
+
+
+def fit_forced_equilibria(states: np.ndarray, inputs: np.ndarray) -> CurveFit | None:
+    """Step 2 as the float64 method does it: the fit of :func:`fixed_point_from_settled`, except
+    that a parabola whose lowest value is within its residual noise of zero is taken to touch zero
+    (its vertex is the estimate), with the estimate's jackknife standard error (leave one probe out)
+    and the curve's curvature. None where no estimate exists."""
+    fit = _fit_curve(states, inputs, noise_aware=True)
+    if fit is None:
+        return None
+    point, curvature, slope, touching = fit
+    noise = np.inf
+    J = len(states)
+    if J >= 4:
+        others = [_fit_curve(np.delete(states, j, axis=0), np.delete(inputs, j, axis=0), noise_aware=True)
+                  for j in range(J)]
+        if all(o is not None for o in others):
+            points = np.stack([o[0] for o in others])
+            noise = float(np.sqrt((J - 1) / J * ((points - points.mean(axis=0)) ** 2).sum(axis=1).sum()))
+    return CurveFit(point, noise, curvature, slope, touching)
 
 
 def _fit_each(task, probe: ProbeResult) -> np.ndarray:
@@ -167,45 +243,105 @@ def _fit_each(task, probe: ProbeResult) -> np.ndarray:
     return estimates
 
 
+def _fit_each_with_noise(task, probe: ProbeResult) -> list:
+    """:func:`fit_forced_equilibria` per learner (None where there is no estimate inside D)."""
+    fits = []
+    for i, keep in enumerate(probe.settled):
+        fit = fit_forced_equilibria(probe.states[i, keep], probe.inputs[i, keep])
+        fits.append(fit if fit is not None and task.region.contains(fit.point) else None)
+    return fits
+
+
 def remove_bias(result, progress: bool = True) -> None:
-    """Steps 1–4 for every learner of a :class:`~chaos_naf.trainer.TrainingResult`, in place:
-    sets ``result.bias`` (E, m) and ``result.fixed_point_estimates`` (E, n; NaN where the probes
-    failed, in which case that learner's bias stays 0) and re-evaluates ``result.final``.
+    """Steps 1–4 for every learner of a :class:`BiasRemovalResult`, in place: sets ``result.bias``
+    (E, m) and ``result.fixed_point_estimates`` (E, n; NaN where the probes failed, in which case
+    that learner's bias stays 0) and re-evaluates ``result.final``.
 
     Stage 1 probes constant offsets ``config.probe_offsets`` (and 0) around the learned policy.
     Each later stage re-probes around the current estimate ``x_hat*``: probe j puts the policy's
     zero-input point at ``x_hat* + j h v`` (``j = -2..2``, ``v`` the main direction of the
     stage-1 settled points, ``h`` from ``config.probe_spacings``), so the settled points straddle
     the fixed point, and the fit is repeated on them.
+
+    With ``config.probe_precision = "float64"`` the policy is evaluated in double precision, fits
+    know their noise (:func:`fit_forced_equilibria`), and up to ``config.probe_refinements``
+    further stages follow, each at a tenth of the previous spacing, for the learners whose
+    estimate still moved by more than its own noise; a stage's estimate replaces the previous one
+    only where its noise is smaller. ``result.probe_estimates`` (E, stages, n) keeps every stage's
+    estimates, ``result.fixed_point_noise`` their final standard error.
     """
     config, task, network = result.config, result.task, result.network
+    precision = config.probe_precision
     E, n, m = network.n_learners, task.system.state_dim, task.system.input_dim
     center = np.asarray(task.region.center)
     start = np.broadcast_to(center, (E, n)).copy()
     offsets = np.concatenate([[0.0], np.asarray(config.probe_offsets, dtype=float)])
-    probe = probe_settled_points(task, network, np.broadcast_to(-offsets[None, :, None], (E, len(offsets), m)).copy(),
-                                 start, config.probe_steps)
-    estimates = _fit_each(task, probe)
+
+    def probe_and_fit(shift, starts):
+        probe = probe_settled_points(task, network, shift, starts, config.probe_steps, config.probe_tolerance,
+                                     precision)
+        if precision == "float32":
+            return probe, _fit_each(task, probe), None
+        fits = _fit_each_with_noise(task, probe)
+        return probe, np.array([f.point if f is not None else np.full(n, np.nan) for f in fits]), fits
+
+    probe, estimates, fits = probe_and_fit(np.broadcast_to(-offsets[None, :, None], (E, len(offsets), m)).copy(),
+                                           start)
+    noise, curvature, slope = np.full(E, np.inf), np.full(E, np.nan), np.full(E, np.nan)
+
+    def keep_fits(rows, fits):
+        for i in rows:
+            noise[i], curvature[i], slope[i] = fits[i].noise, fits[i].curvature, fits[i].slope
+
+    if fits is not None:
+        keep_fits([i for i, f in enumerate(fits) if f is not None], fits)
     direction = np.tile(np.eye(n)[0], (E, 1))
     for i, keep in enumerate(probe.settled):
         if keep.sum() >= 2:
             points = probe.states[i, keep]
             direction[i] = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)[2][0]
     steps = np.arange(-2, 3)
-    for spacing in tqdm(config.probe_spacings, desc="closed-loop probes", disable=not progress):
+    history = [estimates.copy()]
+    moved = np.full(E, np.inf)
+    schedule = list(config.probe_spacings)
+    refinements = config.probe_refinements if precision == "float64" else 0
+    stages = tqdm(total=len(schedule) + refinements, desc="closed-loop probes", disable=not progress)
+    spacing, stage = None, 0
+    while True:
+        fixed = stage < len(schedule)
+        if fixed:
+            spacing = schedule[stage]
+        else:
+            active = np.all(np.isfinite(estimates), axis=1) & (moved > noise)
+            if stage - len(schedule) >= refinements or not active.any():
+                break
+            spacing = spacing / 10
         valid = np.all(np.isfinite(estimates), axis=1)
         points = estimates[:, None, :] + spacing * steps[None, :, None] * direction[:, None, :]  # (E, 5, n)
         points = np.where(valid[:, None, None], points, center)
-        shift = network.act(points - center)                     # zero input at each probe point
-        probe = probe_settled_points(task, network, shift, np.where(valid[:, None], estimates, start),
-                                     config.probe_steps)
-        refined = _fit_each(task, probe)
+        shift = network.act(points - center, precision)              # zero input at each probe point
+        _, refined, fits = probe_and_fit(shift, np.where(valid[:, None], estimates, start))
         better = valid & np.all(np.isfinite(refined), axis=1)
+        if not fixed:
+            # a refinement replaces an estimate only where it is more precise, for the learners still moving
+            better &= active & np.array([f is not None and f.noise < noise[i] for i, f in enumerate(fits)])
+        moved = np.where(better, np.linalg.norm(np.nan_to_num(refined - estimates, nan=np.inf), axis=1),
+                         0.0 if not fixed else moved)
         estimates[better] = refined[better]
+        if fits is not None:
+            keep_fits(np.flatnonzero(better), fits)
+        history.append(estimates.copy())
+        stages.update()
+        stage += 1
+    stages.close()
     valid = np.all(np.isfinite(estimates), axis=1)
     s_star = np.where(valid[:, None], estimates - center, 0.0)
-    result.bias = np.where(valid[:, None], network.act(s_star), 0.0)
+    result.bias = np.where(valid[:, None], network.act(s_star, precision), 0.0)
     result.fixed_point_estimates = estimates
+    if precision == "float64":
+        history += [estimates.copy()] * (1 + len(schedule) + refinements - len(history))
+        result.probe_estimates = np.stack(history, axis=1)
+        result.fixed_point_noise, result.curve_curvature, result.curve_slope = noise, curvature, slope
     result.final = _greedy_with_bias(result)
 
 
@@ -213,25 +349,48 @@ def _greedy_with_bias(result) -> dict:
     """The final greedy metrics of Algorithm 1's training for the bias-removed policy."""
     config, task = result.config, result.task
     streams = [LearnerStreams(seed) for seed in result.trained_seeds]
-    metrics = greedy_metrics(config, task, biased_act(result.network, result.bias), [s.eval for s in streams],
-                             config.final_eval_starts, with_reference_start=True)
+    metrics = greedy_metrics(config, task, biased_act(result.network, result.bias, config.probe_precision),
+                             [s.eval for s in streams], config.final_eval_starts, with_reference_start=True)
     metrics.update(value_extremes(result.network, task.region, config.eval_grid))
     return metrics
+
+
+def certified_distance(abs_u, curvature, slope) -> np.ndarray:
+    """From the probe data alone: how far from the fixed point an equilibrium of the bias-removed
+    loop can lie when its steady input is ``abs_u``. On the fitted forced-equilibrium curve
+    ``|u*(d)| = curvature d^2 + slope d`` around the fixed point, the input ``abs_u`` is reached at
+    ``d = 2 abs_u / (slope + sqrt(slope^2 + 4 curvature abs_u))`` (``sqrt(abs_u / curvature)`` where
+    the curve only touches zero, ``abs_u / slope`` where it crosses); the bound is twice that, a
+    margin for the fit's own error. inf where the curve is unknown."""
+    abs_u = np.asarray(abs_u, dtype=float)
+    curvature, slope = np.asarray(curvature, dtype=float), np.asarray(slope, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = 2 * abs_u / (slope + np.sqrt(slope ** 2 + 4 * curvature * abs_u))
+    d = np.where(abs_u == 0, 0.0, d)
+    return np.where(np.isfinite(curvature) & np.isfinite(slope), 2 * d, np.inf)
 
 
 def self_check(result) -> np.ndarray:
     """Truth-free check per learner (E,): in ``config.self_check_runs`` greedy runs of the
     bias-removed controller from random starts on the attractor, does every run end in D with
-    ``|u| < SELF_CHECK_MAX_INPUT``? Uses the learner's own ``check`` stream, so it does not depend on E."""
+    ``|u| < SELF_CHECK_MAX_INPUT``? With ``config.self_check_distance`` (float64 probes), every
+    run's :func:`certified_distance` must also be below it; the largest is kept in
+    ``result.certified_distance``. Uses the learner's own ``check`` stream, so it does not depend on E."""
     config, (system, region, _, _) = result.config, result.task
     streams = [LearnerStreams(seed) for seed in result.trained_seeds]
     E, n = len(streams), system.state_dim
     starts = random_starts(system, [s.check for s in streams], config.self_check_runs, config.init_low,
                            config.init_high, config.start_burn_in)
-    policy = GreedyPolicy(biased_act(result.network, result.bias), region, E, system.input_dim)
+    policy = GreedyPolicy(biased_act(result.network, result.bias, config.probe_precision), region, E,
+                          system.input_dim)
     run = closed_loop(system, policy, starts.reshape(-1, n), config.steps_per_behaviour)
-    held = region.contains(run.final_state) & (run.final_abs_u < SELF_CHECK_MAX_INPUT)
-    return held.reshape(E, -1).all(axis=1)
+    held = (region.contains(run.final_state) & (run.final_abs_u < SELF_CHECK_MAX_INPUT)).reshape(E, -1)
+    if config.self_check_distance is not None and result.curve_curvature is not None:
+        bound = certified_distance(run.final_abs_u.reshape(E, -1), result.curve_curvature[:, None],
+                                   result.curve_slope[:, None])
+        result.certified_distance = np.where(held.all(axis=1), bound.max(axis=1), np.inf)
+        held &= bound < config.self_check_distance
+    return held.all(axis=1)
 
 
 def train_bias_removal(config, seeds, *, task=None, progress: bool = True, initial_params=None,
@@ -288,5 +447,9 @@ def _replace_learners(result, rows: np.ndarray, retry) -> None:
     result.fixed_point_estimates[rows] = retry.fixed_point_estimates
     result.self_check_passed[rows] = retry.self_check_passed
     result.restarts[rows] = retry.restarts
+    for name in ("probe_estimates", "fixed_point_noise", "curve_curvature", "curve_slope", "certified_distance"):
+        values = getattr(retry, name)
+        if values is not None:
+            getattr(result, name)[rows] = values
     for row, seed in zip(rows, retry.trained_seeds):
         result.trained_seeds[row] = seed

@@ -15,13 +15,15 @@ from typing import Callable, Mapping, Sequence
 
 from ..paper import algorithm
 from ..paper.algorithm import TrainingResult
-from ..paper.config import AlgorithmConfig
-from ..paper.validation import check_integer
+from ..paper.config import AlgorithmConfig, ConfigError, checked_init
+from ..paper.task import Task
+from ..paper.validation import check_integer, check_number, check_seeds
 from .bias_removal import BiasRemovalResult, train_bias_removal
 
 __all__ = ["Config", "Method", "METHODS", "METHOD_SETTINGS", "train"]
 
 
+@checked_init
 @dataclass(frozen=True)
 class Config(AlgorithmConfig):
     """Every setting of a training run: Algorithm 1's (inherited, with their sources) and those of
@@ -49,6 +51,22 @@ class Config(AlgorithmConfig):
     fresh seed (``seed + 1000003 * attempt``); 2 in :data:`METHOD_SETTINGS`."""
     probe_steps: int = 10000
     """``bias-removal`` only: steps each probe is allowed to settle."""
+    probe_precision: str = "float32"
+    """``bias-removal`` only: the precision the trained network is evaluated in for the probes, the
+    bias and the controller: "float32" (the network's own, as trained) or "float64" (the same
+    weights in double precision, so a settled loop can settle to rounding; ``bias-removal``)."""
+    probe_tolerance: float = 1e-6
+    """``bias-removal`` only: a probe has settled when its last step moved less than this (infinity
+    norm). 1e-6 suits float32, whose settled states keep moving by ~1e-8; float64 meets 1e-13."""
+    probe_refinements: int = 0
+    """``bias-removal`` with float64 probes only: at most this many further re-probe stages after
+    ``probe_spacings``, each at a tenth of the previous spacing, while a learner's estimate moved by
+    more than its own noise (a jackknife over the probe points); 3 for ``bias-removal``."""
+    self_check_distance: float | None = None
+    """``bias-removal`` with float64 probes only: the self-check also requires the certified
+    distance of every settled run to the fixed point (from the curvature and slope of the probes'
+    forced-equilibrium curve, no truth) to be below this, in state units; 1e-6 for ``bias-removal``.
+    None: the input test alone (the float32 method)."""
 
     TUPLE_FIELDS = AlgorithmConfig.TUPLE_FIELDS + ("probe_offsets", "probe_spacings", "restart_checks")
 
@@ -61,6 +79,12 @@ class Config(AlgorithmConfig):
             except ValueError as error:
                 problems.append(str(error))
 
+        if not isinstance(self.probe_precision, str) or self.probe_precision not in ("float32", "float64"):
+            problems.append(f"probe_precision must be 'float32' or 'float64'; got {self.probe_precision!r}")
+        check(check_number, "probe_tolerance", self.probe_tolerance, low=0, low_open=True)
+        check(check_integer, "probe_refinements", self.probe_refinements, 0)
+        if self.self_check_distance is not None:
+            check(check_number, "self_check_distance", self.self_check_distance, low=0, low_open=True)
         if not isinstance(self.method, str) or self.method not in METHODS:
             problems.append(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
         elif self.method == "paper" and self.restart_checks:
@@ -87,8 +111,8 @@ class Config(AlgorithmConfig):
         """The configuration of a method of :data:`METHODS`: its settings, then ``overrides``.
         ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets clipped to <= 0 for
         20 behaviours, settings that capture reliably (chapter 5)."""
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+        if not isinstance(method, str) or method not in METHODS:
+            raise ConfigError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
         return cls(**{**METHODS[method].settings, **overrides, "method": method})
 
 
@@ -113,7 +137,8 @@ METHODS: dict[str, Method] = {
         "ours: paper's NAF (sigma=0.5, TD targets clipped to <= 0, restarts of learners that do not hold "
         "the state), then a model-free closed-loop fixed-point probe and removal of the policy's bias "
         "u = mu(s) - mu(s*).",
-        {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2},
+        {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2,
+         "probe_precision": "float64", "probe_tolerance": 1e-13, "probe_refinements": 3, "self_check_distance": 1e-6},
         train_bias_removal, BiasRemovalResult),
 }
 
@@ -131,5 +156,10 @@ def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=Non
     config = Config() if config is None else config
     if not isinstance(config, Config):
         raise ValueError(f"config must be a chaos_naf.Config; got {type(config).__name__}")
+    seeds = check_seeds(seeds)
+    if task is not None and not isinstance(task, Task):
+        raise ValueError(f"task must be a chaos_naf.paper.task.Task (from make_task); got {type(task).__name__}")
+    dims = (task.system.state_dim, task.system.input_dim) if task is not None else (2, 1)
+    config.check_memory(len(seeds), *dims, name="len(seeds)")       # before anything is allocated
     return METHODS[config.method].run(config, seeds, task=task, progress=progress, initial_params=initial_params,
                                       hooks=hooks)

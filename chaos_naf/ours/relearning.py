@@ -15,6 +15,7 @@ continuing run (it costs M (M + 1) / 2 behaviours instead of M).
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from typing import NamedTuple, Sequence
 
@@ -142,7 +143,8 @@ def _store(arrays: dict, m: int, stage: TrainingResult, seconds: float, region: 
     for k, p in enumerate(stage.network.params):
         arrays[f"{m}/param/{k}"] = p.detach().cpu().numpy()
     for name in ("bias", "fixed_point_estimates", "self_check_passed"):
-        if getattr(stage, name) is not None:
+        # the paper's TrainingResult has no records of the bias-removal method
+        if getattr(stage, name, None) is not None:
             arrays[f"{m}/{name}"] = np.asarray(getattr(stage, name))
     arrays[f"{m}/meta"] = np.array(json.dumps({"wall_time_s": seconds, "region": region.to_dict()}))
 

@@ -117,6 +117,11 @@ class TrainingResult:
         """What a method records about learner ``i`` beyond its metrics (for files and summaries)."""
         return {"trained_seed": int(self.trained_seeds[i])}
 
+    @property
+    def controller_precision(self) -> str:
+        """The precision the learners' controllers evaluate their policy in: the network's own."""
+        return "float32"
+
 
 class Learners:
     """The state of E learners that Algorithm 1 updates: networks, targets, optimiser, buffers, and

@@ -2,16 +2,72 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import json
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .validation import check_integer, check_number
 
-__all__ = ["AlgorithmConfig"]
+__all__ = ["AlgorithmConfig", "ConfigError", "checked_init", "physical_memory_bytes"]
 
 
+class ConfigError(ValueError, TypeError):
+    """A configuration that cannot be built: one line naming each bad field and what is allowed.
+
+    A ``ValueError`` (a bad value) that is also a ``TypeError``, which Python raises for an unknown
+    keyword argument, so either ``except`` catches it."""
+
+
+def checked_init(cls):
+    """Wrap the ``__init__`` a dataclass generated so that unknown or surplus arguments raise a
+    :class:`ConfigError` of one line instead of Python's ``TypeError`` (apply above ``@dataclass``)."""
+    generated = cls.__init__
+    signature = inspect.signature(generated)
+    names = [name for name in signature.parameters if name != "self"]
+
+    @functools.wraps(generated)
+    def __init__(self, *args, **kwargs):
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown Config fields: {', '.join(unknown)}")
+        if len(args) > len(names):
+            raise ConfigError(f"Config takes at most {len(names)} positional values; got {len(args)}")
+        doubled = sorted(set(names[:len(args)]) & set(kwargs))
+        if doubled:
+            raise ConfigError(f"Config fields given twice (by position and by name): {', '.join(doubled)}")
+        generated(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls
+
+
+def _plain(value):
+    """numpy scalars as the Python numbers and strings they hold (numpy booleans stay, to be refused)."""
+    if isinstance(value, np.bool_):
+        return value
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.str_):
+        return str(value)
+    return value
+
+
+def physical_memory_bytes() -> int | None:
+    """This machine's physical memory in bytes (None where the platform does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+@checked_init
 @dataclass(frozen=True)
 class AlgorithmConfig:
     """Every setting of Algorithm 1 and of its greedy evaluation. Each field says where its default
@@ -109,9 +165,28 @@ class AlgorithmConfig:
     """torch device of the learners' networks: "cpu", or "cuda" when torch sees a GPU."""
 
     def __post_init__(self):
+        self._normalise()
         problems = self.problems()
         if problems:
-            raise ValueError("; ".join(problems))
+            raise ConfigError("; ".join(problems))
+
+    def _normalise(self) -> None:
+        """numpy scalars become Python numbers (also inside the tuple fields), integers given for a
+        float field become floats and ``p`` becomes 1, 2 or inf: equal
+        configurations have equal fields, so :meth:`fingerprint` and ``==`` agree with the values."""
+        for f in dataclasses.fields(self):
+            value = _plain(getattr(self, f.name))
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+            if isinstance(value, tuple):
+                value = tuple(_plain(v) for v in value)
+                if isinstance(default, tuple) and default and all(type(d) is float for d in default):
+                    value = tuple(float(v) if type(v) is int else v for v in value)
+            elif type(value) is int and (type(default) is float or str(f.type).startswith("float")):
+                value = float(value)
+            if f.name == "p" and type(value) in (int, float) and value in (1, 2, np.inf):
+                value = np.inf if value == np.inf else int(value)
+            object.__setattr__(self, f.name, value)
 
     def problems(self) -> list[str]:
         """What is wrong with the fields, one line each (empty when the configuration is valid)."""
@@ -137,18 +212,18 @@ class AlgorithmConfig:
         check(check_number, "ou_sigma", self.ou_sigma, low=0)
         check(check_number, "b", self.b)
         check(check_number, "eta", self.eta)
-        if isinstance(self.p, (bool, np.bool_)) or self.p not in (1, 2, np.inf):
+        if type(self.p) not in (int, float) or self.p not in (1, 2, np.inf):
             problems.append(f"p must be 1, 2 or inf; got {self.p!r}")
         if not (isinstance(self.hidden, tuple) and self.hidden and all(
                 isinstance(h, (int, np.integer)) and not isinstance(h, (bool, np.bool_)) and h >= 1
                 for h in self.hidden)):
             problems.append(f"hidden must be a non-empty tuple of positive layer widths; got {self.hidden!r}")
-        try:
+        box_ok = all(isinstance(corner, tuple) and corner and all(
+            type(v) in (int, float) for v in corner) for corner in (self.init_low, self.init_high))
+        if box_ok:
             low, high = np.asarray(self.init_low, dtype=float), np.asarray(self.init_high, dtype=float)
-            box_ok = (low.shape == high.shape and low.ndim == 1 and low.size >= 1 and np.all(np.isfinite(low))
-                      and np.all(np.isfinite(high)) and not np.any(low > high))
-        except (TypeError, ValueError):
-            box_ok = False
+            box_ok = (low.shape == high.shape and np.all(np.isfinite(low)) and np.all(np.isfinite(high))
+                      and not np.any(low > high))
         if not box_ok:
             problems.append(f"init_low and init_high must be finite corners of a box of the same length with "
                             f"init_low <= init_high; got {self.init_low!r} and {self.init_high!r}")
@@ -165,11 +240,59 @@ class AlgorithmConfig:
                 problems.append(f"device must be a torch device name such as 'cpu' or 'cuda'; got {self.device!r}")
         return problems
 
+    def memory_estimate(self, n_learners: int, state_dim: int = 2, input_dim: int = 1) -> dict:
+        """Bytes the largest arrays of a training run of ``n_learners`` learners on a system of
+        these dimensions may hold at once, by part (an upper estimate; see :meth:`check_memory`)."""
+        E, n, m = n_learners, state_dim, input_dim
+        K, M = self.steps_per_behaviour, self.behaviours
+        widths = [n, *self.hidden, 1 + m + m * (m + 1) // 2]
+        params = sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
+        activations = sum(widths[1:])
+        starts = max(self.eval_starts, self.final_eval_starts)
+        grid = self.eval_grid ** n
+        # The replay storage doubles from 4096 rows up to the capacity (or what a run can store);
+        # while it grows, the old and the new storage coexist.
+        rows = min(self.buffer_size, max(4096, 2 * M * K))
+        return {
+            "networks": E * params * 4 * 8,                       # weights, target, Adam moments, grads, copies
+            "replay buffers": E * rows * (2 * n + m + 2) * 4 * 3 // 2,
+            "minibatches": E * self.batch_size * (8 + (2 * n + m + 2) * 4 * 3 + activations * 4 * 6),
+            "exploration noise": E * K * m * 8 * 3,
+            "history": E * M * 16 * 8,
+            "greedy evaluation": E * starts * (n * 8 * 8 + activations * 4 * 2),
+            "value extremes": E * grid * (activations + m * m) * 4 * 2 + grid * n * 8,
+            "region estimation": self.observe_initial * n * 8 * 2,
+        }
+
+    def check_memory(self, n_learners: int, state_dim: int = 2, input_dim: int = 1, *,
+                     available: int | None = None, name: str = "n_learners") -> None:
+        """A :class:`ConfigError` when a run of ``n_learners`` learners would need more memory than
+        this machine has (``available`` bytes; default: its physical memory), before anything is
+        allocated. ``name`` is how the message names the learner count (``--learners`` on the
+        command line)."""
+        n_learners = check_integer(name, n_learners, 1)
+        available = physical_memory_bytes() if available is None else available
+        if available is None:
+            return
+        parts = self.memory_estimate(n_learners, state_dim, input_dim)
+        total = sum(parts.values())
+        if total <= available:
+            return
+        fixed = self.memory_estimate(1, state_dim, input_dim)["region estimation"]
+        per_learner = max((total - parts["region estimation"]) / n_learners, 1)
+        most = int(max(available - fixed, 0) // per_learner)
+        largest = max(parts, key=parts.get)
+        advice = (f"use at most {most} learner(s) with these settings, or smaller settings" if most >= 1
+                  else "these settings do not fit even one learner; make them smaller")
+        raise ConfigError(f"{name} {n_learners}: training needs about {total / 2 ** 30:.3g} GiB of memory "
+                          f"({largest} {parts[largest] / 2 ** 30:.3g} GiB), more than the {available / 2 ** 30:.3g} "
+                          f"GiB this machine has; {advice}")
+
     def replace(self, **changes):
         """A copy with some fields changed (and checked again)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
-            raise ValueError(f"unknown Config fields: {', '.join(sorted(unknown))}")
+            raise ConfigError(f"unknown Config fields: {', '.join(sorted(unknown))}")
         return dataclasses.replace(self, **changes)
 
     #: Fields stored as tuples (JSON gives lists).
@@ -181,7 +304,12 @@ class AlgorithmConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict):
+    def from_dict(cls, data: Mapping):
+        """The configuration :meth:`to_dict` wrote (also after a JSON round trip). A key that is no
+        field raises a :class:`ConfigError` naming it, as :meth:`replace` does; the fields of a
+        subclass (``Config``'s method settings, read into an ``AlgorithmConfig``) are skipped."""
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"a Config is read from a dict of its fields; got {type(data).__name__}")
         data = dict(data)
         if data.get("p") == "inf":
             data["p"] = np.inf
@@ -189,8 +317,21 @@ class AlgorithmConfig:
             if name in data and isinstance(data[name], list):
                 data[name] = tuple(data[name])
         known = {f.name for f in dataclasses.fields(cls)}
+        of_subclasses = {f.name for sub in _subclasses(cls) for f in dataclasses.fields(sub)}
+        unknown = sorted(str(k) for k in data if k not in known and k not in of_subclasses)
+        if unknown:
+            raise ConfigError(f"unknown Config fields: {', '.join(unknown)}")
         return cls(**{k: v for k, v in data.items() if k in known})
 
     def fingerprint(self) -> str:
         """A stable text of every field, for cache keys."""
         return json.dumps(self.to_dict(), sort_keys=True)
+
+
+def _subclasses(cls) -> list:
+    found = []
+    for sub in cls.__subclasses__():
+        if dataclasses.is_dataclass(sub):
+            found.append(sub)
+        found += _subclasses(sub)
+    return found

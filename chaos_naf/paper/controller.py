@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -28,6 +30,7 @@ import numpy as np
 from .files import to_jsonable, write_atomically
 from .network import numpy_policy
 from .region import BoxRegion
+from .validation import check_number
 
 __all__ = ["Controller", "ControllerFileError", "FORMAT", "FORMAT_VERSION"]
 
@@ -62,8 +65,13 @@ class Controller:
 
     stateful = False
 
+    #: The precisions a controller's policy can be evaluated in (see ``precision``).
+    PRECISIONS = ("float32", "float64")
+
     def __init__(self, params: Sequence[np.ndarray], mu_scale: float, region: BoxRegion,
-                 bias: np.ndarray | None = None, metadata: dict | None = None):
+                 bias: np.ndarray | None = None, metadata: dict | None = None, precision: str = "float32"):
+        if precision not in self.PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(self.PRECISIONS)}; got {precision!r}")
         if not isinstance(region, BoxRegion):
             raise TypeError(f"region must be a BoxRegion; got {type(region).__name__}")
         if not (isinstance(mu_scale, (int, float, np.floating)) and math.isfinite(mu_scale) and mu_scale > 0):
@@ -92,6 +100,11 @@ class Controller:
         if bias.shape != (m,) or not np.all(np.isfinite(bias)):
             raise ValueError(f"bias must hold {m} finite number(s); got {np.asarray(bias).tolist()}")
         self._weights, self._biases = weights, biases
+        #: "float32": the network's own precision (products in float32, tanh in float64);
+        #: "float64": the same weights evaluated in double precision (the bias-removal method's)
+        self.precision = precision
+        self._layers = list(zip(weights, biases)) if precision == "float32" else [
+            (W.astype(np.float64), b.astype(np.float64)) for W, b in zip(weights, biases)]
         self.mu_scale = float(mu_scale)
         self.region = region
         self.bias = bias
@@ -110,11 +123,10 @@ class Controller:
 
     def policy(self, s) -> np.ndarray:
         """``mu(s) - bias`` for transformed states ``s`` of shape (..., n) → (..., m); no check of D."""
-        h = np.asarray(s, dtype=np.float32)
+        h = np.asarray(s, dtype=np.float32 if self.precision == "float32" else np.float64)
         if h.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (..., {self.state_dim}); got {h.shape}")
-        mu = numpy_policy(list(zip(self._weights, self._biases)), h, self.mu_scale, self.input_dim,
-                          tanh_dtype=np.float64)
+        mu = numpy_policy(self._layers, h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
         return mu - self.bias
 
     def inputs(self, x) -> np.ndarray:
@@ -177,7 +189,8 @@ class Controller:
         metadata.update(result.learner_record(int(i)))
         if result.final:
             metadata["final_metrics"] = {k: np.asarray(v)[i] for k, v in result.final.items()}
-        return cls(params, config.mu_scale, task.region, bias=bias, metadata=metadata)
+        return cls(params, config.mu_scale, task.region, bias=bias, metadata=metadata,
+                   precision=result.controller_precision)
 
     # -------------------------------------------------------------------------------------- file
     def save(self, path) -> Path:
@@ -190,6 +203,7 @@ class Controller:
         metadata["region"] = self.region.to_dict()
         metadata["mu_scale"] = self.mu_scale
         metadata["bias"] = self.bias.tolist()
+        metadata["precision"] = self.precision
         tensors = {}
         for layer, (W, b) in enumerate(zip(self._weights, self._biases)):
             tensors[f"W{layer}"] = torch.from_numpy(W.copy())
@@ -207,6 +221,8 @@ class Controller:
         corrupt or truncated file, a file of another format or version, or wrong tensors."""
         import torch
 
+        if not isinstance(path, (str, os.PathLike)):
+            raise ControllerFileError(f"a controller file is named by a path; got {type(path).__name__}")
         path = Path(path)
         where = f"controller file {str(path)!r}"
         if not path.exists():
@@ -214,7 +230,9 @@ class Controller:
         if not path.is_file():
             raise ControllerFileError(f"{where} is not a file")
         try:
-            payload = torch.load(path, weights_only=True, map_location="cpu")
+            with warnings.catch_warnings():  # a damaged archive is reported below, in one line
+                warnings.simplefilter("ignore")
+                payload = torch.load(path, weights_only=True, map_location="cpu")
         except Exception as error:  # torch raises many kinds for a damaged archive
             text = str(error).strip()
             reason = type(error).__name__ + (f": {text.splitlines()[0][:160]}" if text else "")
@@ -232,11 +250,13 @@ class Controller:
             metadata = json.loads(payload["metadata_json"])
             if not isinstance(metadata, dict):
                 raise TypeError("metadata_json is not a JSON object")
-            region = BoxRegion.from_dict(metadata["region"])
-            mu_scale = float(metadata["mu_scale"])
-        except (KeyError, TypeError, ValueError) as error:
+            region = _checked_region(metadata["region"])
+            mu_scale = check_number("mu_scale", metadata["mu_scale"], low=0, low_open=True)
+        except (KeyError, TypeError, ValueError, RecursionError) as error:
+            reason = " ".join(str(error).split())[:300]
             raise ControllerFileError(f"{where} has invalid metadata: expected a JSON object with 'region' "
-                                      f"and 'mu_scale' ({error})") from error
+                                      f"(finite centre and corners, low <= centre <= high) and a positive "
+                                      f"'mu_scale' ({reason})") from None
         tensors = payload.get("tensors")
         if not isinstance(tensors, dict) or not all(isinstance(t, torch.Tensor) for t in tensors.values()):
             raise ControllerFileError(f"{where} has no 'tensors' dictionary of tensors")
@@ -247,10 +267,62 @@ class Controller:
         if layers == 0 or set(tensors) != expected:
             raise ControllerFileError(f"{where} has tensors {sorted(tensors)}; expected W0, b0, ..., "
                                       f"W{{L-1}}, b{{L-1}} and bias")
+        try:
+            arrays = {name: _plain_array(tensor) for name, tensor in tensors.items()}
+        except ValueError as error:
+            raise ControllerFileError(f"{where} holds tensors that are not dense real numbers: {error}") from None
         params = []
         for layer in range(layers):
-            params += [tensors[f"W{layer}"].numpy(), tensors[f"b{layer}"].numpy()]
+            params += [arrays[f"W{layer}"], arrays[f"b{layer}"]]
         try:
-            return cls(params, mu_scale, region, bias=tensors["bias"].numpy(), metadata=metadata)
+            controller = cls(params, mu_scale, region, bias=arrays["bias"], metadata=metadata,
+                             precision=metadata.get("precision", "float32"))
         except (TypeError, ValueError) as error:
-            raise ControllerFileError(f"{where} holds inconsistent weights: {error}") from error
+            raise ControllerFileError(f"{where} holds inconsistent weights: {error}") from None
+        with np.errstate(all="ignore"):
+            probe = controller.policy(_probe_states(region))
+        if not np.all(np.isfinite(probe)):
+            raise ControllerFileError(f"{where} holds weights whose inputs are not finite on D (overflowing "
+                                      f"or cancelling layers); it cannot control the system")
+        return controller
+
+
+def _checked_region(data) -> BoxRegion:
+    """The region of a controller file: finite, the same dimension throughout, low <= centre <= high."""
+    region = BoxRegion.from_dict(data)
+    center, low, high = (np.asarray(v, dtype=float) for v in (region.center, region.low, region.high))
+    if not (center.ndim == 1 and center.size >= 1 and center.shape == low.shape == high.shape):
+        raise ValueError(f"the region's centre and corners must have one length; got {data!r}")
+    if not (np.all(np.isfinite(center)) and np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ValueError(f"the region must be finite; got {data!r}")
+    if not (np.all(low < high) and np.all(low <= center) and np.all(center <= high)):
+        raise ValueError(f"the region must satisfy low < high and low <= centre <= high; got {data!r}")
+    return region
+
+
+def _plain_array(tensor) -> np.ndarray:
+    """A dense, real torch tensor as a numpy array (half precision widened to float32)."""
+    import torch
+
+    if tensor.layout != torch.strided or tensor.is_quantized or tensor.is_complex() or tensor.device.type != "cpu":
+        raise ValueError(f"a tensor of layout {tensor.layout}, dtype {tensor.dtype} on {tensor.device}")
+    tensor = tensor.detach()
+    if tensor.dtype in (torch.bfloat16, torch.float16):
+        tensor = tensor.to(torch.float32)
+    try:
+        return tensor.numpy().copy()
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(f"a tensor of dtype {tensor.dtype} ({' '.join(str(error).split())[:120]})") from None
+
+
+def _probe_states(region: BoxRegion) -> np.ndarray:
+    """States of D' where a loaded controller must give finite inputs: the centre, corners (up to
+    1024) and 256 fixed pseudo-random points."""
+    low = np.asarray(region.low, dtype=float) - np.asarray(region.center, dtype=float)
+    high = np.asarray(region.high, dtype=float) - np.asarray(region.center, dtype=float)
+    n = low.size
+    corners = np.array(np.meshgrid(*[[0.0, 1.0]] * min(n, 10), indexing="ij")).reshape(min(n, 10), -1).T
+    corners = np.concatenate([corners, np.zeros((len(corners), n - min(n, 10)))], axis=1)
+    inside = np.random.default_rng(0).uniform(size=(256, n))
+    fractions = np.concatenate([np.full((1, n), 0.5), corners, inside])
+    return low + fractions * (high - low)

@@ -1,23 +1,28 @@
 """The paper's learning task as a :class:`gymnasium.Env` (Sec. II–IV, Algorithm 1 lines 6 and 17–29).
 
-``GumowskiMiraEnv`` shows an agent only what Algorithm 1 shows its learner:
+:class:`ControlledMapEnv` shows an agent only what Algorithm 1 shows its learner, for the task of
+any controlled map (:func:`~chaos_naf.paper.task.make_task`); :class:`GumowskiMiraEnv` is the
+paper's own task, the Gumowski–Mira map, with the region estimated from the config when no task is
+given:
 
 * **observation** ``s = phi(x) = x - x_hat_f`` in D' (Eq. 4–5), a float32 ``Box`` with the bounds
   of D'. The map's own state ``x`` is in ``info["x"]`` (for plots; a model-free agent ignores it).
-* **action** ``u``, a float32 ``Box(-2, 2, (1,))``: the range of the paper's policy
+* **action** ``u``, a float32 ``Box(-2, 2, (m,))``: the range of the paper's policy
   ``mu(s) = 2 tanh(·)`` (``Config.mu_scale``). The action is applied as given, like Algorithm 1's
   exploratory ``u = mu(s) + delta`` (Eq. 14), which may leave that range.
-* **reward** Eq. (6) through the task's :class:`~chaos_naf.reward.QuadraticReward`: ``-q`` when the
-  state leaves D.
+* **reward** Eq. (6) through the task's :class:`~chaos_naf.paper.reward.QuadraticReward`: ``-q`` when
+  the state leaves D.
 * **terminated** when the state leaves D (``s' = s_out``, the terminal state of Eq. 7–8); the
   observation returned then is the zero vector (``s_out`` is a flag, not a point; ``info["inside"]``
   is False). **truncated** after ``K = Config.steps_per_behaviour`` steps.
-* **reset** draws a start on the attractor as :func:`chaos_naf.evaluate.random_starts` does
+* **reset** draws a start on the attractor as :func:`chaos_naf.paper.evaluation.random_starts` does
   (uniform in ``[init_low, init_high]``, then ``start_burn_in`` uncontrolled steps) and lets the
   uncontrolled map run until the state is inside D (at most ``max_entry_steps`` steps).
-  ``options={"x0": [x, y]}`` starts from a given state instead (e.g. the ``[0.2, 1.8]`` of Fig. 7).
+  ``options={"x0": [...]}`` starts from a given state instead (e.g. the ``[0.2, 1.8]`` of Fig. 7).
 
-Registered as ``"chaos_naf/GumowskiMira-v0"`` by ``import chaos_naf``.
+``import chaos_naf`` registers ``"chaos_naf/GumowskiMira-v0"`` (this module's
+:class:`GumowskiMiraEnv`) and the ids of the other maps of the package
+(:mod:`chaos_naf.ours.systems_registry`), each with ``max_episode_steps`` = K of its runs.
 """
 from __future__ import annotations
 
@@ -30,8 +35,9 @@ from gymnasium import spaces
 from .config import AlgorithmConfig as Config
 from .evaluation import random_starts
 from .task import Task, make_task
+from .validation import check_integer, check_real_vector
 
-__all__ = ["GumowskiMiraEnv", "ENV_ID"]
+__all__ = ["ControlledMapEnv", "GumowskiMiraEnv", "ENV_ID", "register"]
 
 ENV_ID = "chaos_naf/GumowskiMira-v0"
 
@@ -48,12 +54,12 @@ def _task_for(config: Config) -> Task:
     return _TASKS[key]
 
 
-class GumowskiMiraEnv(gymnasium.Env):
-    """The controlled Gumowski–Mira map restricted to the region D, as Algorithm 1 sees it.
+class ControlledMapEnv(gymnasium.Env):
+    """A controlled map restricted to the region D of ``task``, as Algorithm 1 sees it.
 
-    ``config`` (default :class:`Config()`, the paper's settings) gives the map, the region
-    estimation, the reward, K and the start distribution. ``task`` (from :func:`make_task`) skips
-    the region estimation; without it the region is estimated once per config and process.
+    ``task`` (from :func:`make_task`) gives the map, the region D and the reward; ``config``
+    (default :class:`Config()`, the paper's settings) gives K, the policy's range and the start
+    distribution, in the units of ``task.system``.
     """
 
     metadata = {"render_modes": []}
@@ -61,18 +67,24 @@ class GumowskiMiraEnv(gymnasium.Env):
     def __init__(self, config: Config | None = None, task: Task | None = None, render_mode: str | None = None,
                  max_entry_steps: int = 1_000_000):
         if render_mode is not None:
-            raise ValueError(f"GumowskiMiraEnv has no render modes; got render_mode={render_mode!r}")
+            raise ValueError(f"{type(self).__name__} has no render modes; got render_mode={render_mode!r}")
         if config is None:
             config = Config()
         if not isinstance(config, Config):
             raise TypeError(f"config must be a chaos_naf.Config; got {type(config).__name__}")
-        if int(max_entry_steps) < 1:
-            raise ValueError(f"max_entry_steps must be a positive integer; got {max_entry_steps!r}")
+        max_entry_steps = check_integer("max_entry_steps", max_entry_steps, 1)
+        if task is None:
+            task = self._default_task(config)
+        if not isinstance(task, Task):
+            raise TypeError(f"task must be a chaos_naf.paper.task.Task (see make_task); got {type(task).__name__}")
         self.config = config
-        self.task = task if task is not None else _task_for(config)
+        self.task = task
         self.system, self.region, self.reward_function = self.task.system, self.task.region, self.task.reward
         if self.system.state_dim != self.region.dim:
             raise ValueError(f"the region has {self.region.dim} dimensions but the system {self.system.state_dim}")
+        if len(config.init_low) != self.system.state_dim:
+            raise ValueError(f"the config's start box init_low={config.init_low!r} has {len(config.init_low)} "
+                             f"dimension(s) but the system {self.system.state_dim}")
         self.max_entry_steps = int(max_entry_steps)
         self.render_mode = None
         center = np.asarray(self.region.center, dtype=float)
@@ -97,12 +109,14 @@ class GumowskiMiraEnv(gymnasium.Env):
 
     # ------------------------------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            seed = check_integer("seed", seed, 0)
         super().reset(seed=seed)
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict (such as {{'x0': [x, y]}}) or None; got {options!r}")
         options = options or {}
         if options.get("x0") is not None:
-            x = np.array(options["x0"], dtype=float).reshape(-1)
-            if x.shape != (self.system.state_dim,) or not np.all(np.isfinite(x)):
-                raise ValueError(f"options['x0'] must be {self.system.state_dim} finite numbers; got {options['x0']!r}")
+            x = check_real_vector("options['x0']", options["x0"], self.system.state_dim)
         else:
             config = self.config
             x = random_starts(self.system, [self.np_random], 1, config.init_low, config.init_high,
@@ -125,9 +139,7 @@ class GumowskiMiraEnv(gymnasium.Env):
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the episode has ended (the state left D or K steps passed); call reset()")
-        u = np.asarray(action, dtype=float).reshape(-1)
-        if u.shape != (self.system.input_dim,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"the action must be {self.system.input_dim} finite number(s); got {action!r}")
+        u = check_real_vector("the action", action, self.system.input_dim)
         x_next = self.system.step(self._x[None, :], u[None, :])[0]
         obs, s_next, inside_next = self._observe(x_next)
         reward = float(self.reward_function(self._s[None, :], u[None, :], s_next[None, :],
@@ -145,7 +157,25 @@ class GumowskiMiraEnv(gymnasium.Env):
         return None if self._x is None else self._x.copy()
 
 
+    def _default_task(self, config: Config) -> Task:
+        raise TypeError(f"{type(self).__name__} needs a task (see chaos_naf.paper.task.make_task)")
+
+
+class GumowskiMiraEnv(ControlledMapEnv):
+    """The controlled Gumowski–Mira map restricted to the region D, as Algorithm 1 sees it.
+
+    ``config`` (default :class:`Config()`, the paper's settings) gives the map, the region
+    estimation, the reward, K and the start distribution. ``task`` (from :func:`make_task`) skips
+    the region estimation; without it the region is estimated once per config and process.
+    """
+
+    def _default_task(self, config: Config) -> Task:
+        return _task_for(config)
+
+
 def register() -> None:  # also done by ``import chaos_naf``
-    """Register :data:`ENV_ID` with gymnasium (a second call does nothing)."""
+    """Register :data:`ENV_ID` with gymnasium (a second call does nothing), with
+    ``max_episode_steps`` = the paper's K. ``import chaos_naf`` registers the other maps too."""
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="chaos_naf.env:GumowskiMiraEnv")
+        gymnasium.register(id=ENV_ID, entry_point="chaos_naf.paper.env:GumowskiMiraEnv",
+                           max_episode_steps=Config.steps_per_behaviour)

@@ -130,7 +130,7 @@ class ClosedLoop(Mapping):
     inputs: np.ndarray | None = None        #: u_0..u_{K-1}, (K, N, m) (with ``record``)
 
     def __getitem__(self, key):
-        if key not in self._names():
+        if key not in self._names() or getattr(self, key) is None:
             raise KeyError(key)
         return getattr(self, key)
 

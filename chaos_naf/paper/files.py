@@ -4,20 +4,75 @@
 synced, then renamed over the target with ``os.replace``: a reader sees the old file or the new
 one, never a half-written one, and an interrupted write (an exception, Ctrl-C, SIGTERM handled as
 an exception) removes its temporary file. The file gets the usual mode (``0666`` less the umask).
+
+Temporary names carry their owner, ``.NAME.HOST-PID-RANDOM.tmp``: a process killed outright
+(SIGKILL, a power cut) leaves its temporary file behind, and :func:`remove_stale_temporaries_of`
+removes those of a target whose process on this host is gone.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
-import tempfile
+import re
+import secrets
+import socket
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 __all__ = ["write_atomically", "write_text_atomically", "write_npz_atomically", "to_jsonable", "dumps_json",
-           "usual_mode"]
+           "usual_mode", "owner_tag", "OWNER_TAG", "owner_is_gone", "remove_stale_temporaries_of", "host_name"]
+
+#: The pattern of :func:`owner_tag`: ``HOST-PID-RANDOM``.
+OWNER_TAG = r"(?P<host>[A-Za-z0-9_.]+)-(?P<pid>\d+)-[0-9a-f]{8}"
+
+
+def host_name() -> str:
+    """This host's name, reduced to the characters a file name and :data:`OWNER_TAG` allow."""
+    return re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())[:40] or "host"
+
+
+def owner_tag() -> str:
+    """``HOST-PID-RANDOM``: which process on which host made a temporary file or folder."""
+    return f"{host_name()}-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def owner_is_gone(host: str, pid: int) -> bool:
+    """True when the process ``pid`` of this host no longer runs (False for another host, this
+    process, another user's live process or a PID that cannot be asked about)."""
+    if host != host_name() or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, OSError, ValueError):
+        return False
+    return False
+
+
+def remove_stale_temporaries_of(path) -> list[Path]:
+    """Remove the temporary files of :func:`write_atomically` for ``path`` that a killed process
+    left (its owner on this host is gone). Returns what was removed."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    pattern = re.compile(rf"^\.{re.escape(path.name)}\.{OWNER_TAG}(\.[A-Za-z0-9]+)*\.tmp$")
+    removed = []
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        match = pattern.match(entry.name)
+        if match and owner_is_gone(match["host"], int(match["pid"])):
+            try:
+                entry.unlink()
+                removed.append(entry)
+            except OSError:
+                pass
+    return removed
 
 
 def usual_mode(base: int = 0o666) -> int:
@@ -32,13 +87,14 @@ def write_atomically(path, write: Callable, *, suffix: str = ".tmp") -> Path:
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     folder.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=folder)
+    temporary = folder / f".{path.name}.{owner_tag()}{suffix}"
+    handle = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o600)
     try:
         with os.fdopen(handle, "wb") as stream:
             write(stream)
             stream.flush()
             os.fsync(stream.fileno())
-        os.chmod(temporary, usual_mode())  # mkstemp makes 0600
+        os.chmod(temporary, usual_mode())  # created 0600 while it is written
         os.replace(temporary, path)
     except BaseException:
         try:

@@ -97,6 +97,7 @@ class NAFEnsemble:
         rows, cols = torch.tril_indices(self.input_dim, self.input_dim)
         self._tril_rows, self._tril_cols = rows.to(self.device), cols.to(self.device)
         self._numpy_views: list[np.ndarray] | None = None
+        self._float64_copies: list[np.ndarray] | None = None
 
     # ----------------------------------------------------------------------------------------- torch
     def _last_layer(self, s: torch.Tensor, params: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -130,14 +131,24 @@ class NAFEnsemble:
         return [p.detach().clone() for p in self.params]
 
     # ----------------------------------------------------------------------------------------- numpy
-    def act(self, s: np.ndarray) -> np.ndarray:
+    def act(self, s: np.ndarray, precision: str = "float32") -> np.ndarray:
         """``mu(s)`` in numpy for states ``s`` of shape (E, n) → (E, m), or (E, B, n) → (E, B, m).
 
         numpy is several times faster than torch for this tiny per-step product. On CPU the numpy
         arrays are views of the torch weights, so they follow every optimiser step for free.
+        ``precision="float64"`` evaluates the same weights in double precision (states, products and
+        tanh): the policy of a controller whose precision is decided after training.
         """
         s = np.asarray(s)
         single = s.ndim == 2
+        if precision == "float64":
+            h = (s[:, None, :] if single else s).astype(np.float64)
+            copies = self._float64_weights()
+            mu = numpy_policy(list(zip(copies[0::2], copies[1::2])), h, self.mu_scale, self.input_dim,
+                              tanh_dtype=np.float64)
+            return mu[:, 0] if single else mu
+        if precision != "float32":
+            raise ValueError(f"precision must be 'float32' or 'float64'; got {precision!r}")
         h = (s[:, None, :] if single else s).astype(np.float32)
         if h.shape[1] >= 32:
             # Many states per learner: torch's batched GEMM beats numpy's small-matrix loop.
@@ -158,8 +169,15 @@ class NAFEnsemble:
             self._numpy_views = [p.detach().cpu().numpy() for p in self.params]
         return self._numpy_views
 
+    def _float64_weights(self) -> list[np.ndarray]:
+        if self._float64_copies is None:
+            self._float64_copies = [p.detach().cpu().numpy().astype(np.float64) for p in self.params]
+        return self._float64_copies
+
     def weights_changed(self) -> None:
-        """Call after an optimiser step; off the CPU the numpy copies must be refreshed."""
+        """Call after an optimiser step: off the CPU the numpy copies must be refreshed, and the
+        float64 copies always."""
+        self._float64_copies = None
         if self.device.type != "cpu":
             self._numpy_views = None
 

@@ -12,7 +12,7 @@ import numbers
 import numpy as np
 
 __all__ = ["check_integer", "check_number", "check_positive", "check_vector", "check_states", "as_batch",
-           "check_finite"]
+           "check_finite", "check_real_vector", "check_seeds"]
 
 
 def check_integer(name: str, value, minimum: int | None = 1) -> int:
@@ -104,3 +104,42 @@ def check_finite(**values) -> None:
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Real, np.floating, np.integer)) \
                 or not np.isfinite(value):
             raise ValueError(f"{label} must be a finite number; got {value!r}")
+
+
+def _holds_boolean_or_text(value) -> bool:
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_holds_boolean_or_text(v) for v in value)
+    return False
+
+
+def check_real_vector(name: str, value, size: int) -> np.ndarray:
+    """``value`` as a finite float vector of ``size`` entries (any shape holding ``size`` numbers);
+    booleans, text and other objects are refused, not read as numbers."""
+    problem = f"{name} must be {size} finite number(s); got {value!r}"
+    if _holds_boolean_or_text(value):
+        raise ValueError(problem)
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValueError(problem) from None
+    if array.dtype.kind not in "iuf":
+        raise ValueError(problem)
+    array = array.astype(float).reshape(-1)
+    if array.shape != (size,) or not np.all(np.isfinite(array)):
+        raise ValueError(problem)
+    return array
+
+
+def check_seeds(seeds) -> list[int]:
+    """``seeds`` as a non-empty list of distinct integers >= 0 (one per learner); a bare number,
+    text, booleans and floats are refused."""
+    if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+        raise ValueError(f"seeds must be a sequence of integers >= 0; got {seeds!r}")
+    seeds = [check_integer("a seed", s, 0) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must hold at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct; got {seeds}")
+    return seeds

@@ -4,6 +4,8 @@
 module                 what
 =====================  ================================================================
 ``cache``              the result cache of training runs and re-learning stages
+``parallel``           the learners of a run split over processes (bitwise one process's result)
+``progress_log``       one CSV row per learner and behaviour while a run trains
 ``book``               the book's two 100-learner runs, defined once
 ``ablation``           ablations of the bias-removal method
 ``outcomes``           the criteria (captures, precise) and intervals (t, Wilson)

@@ -6,9 +6,13 @@ from typing import Sequence
 from ..ours.bias_removal import BiasRemovalResult, retrain_failures
 from ..ours.methods import Config
 from .cache import cached_train
-from .outcomes import captures, precise, precise_from_reference_start, share_confidence_interval
+from .outcomes import (EXACT_DISTANCE, EXACT_INPUT, captures, exact, precise, precise_from_reference_start,
+                       share_confidence_interval)
 
 __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations", "variant_result"]
+
+#: The bias removal in the network's own float32 precision with fixed probe stages (as first published here).
+FLOAT32_PROBES = dict(probe_precision="float32", probe_tolerance=1e-6, probe_refinements=0, self_check_distance=None)
 
 #: Variant name → Config of that variant, given the number of behaviours.
 ABLATIONS = {
@@ -16,13 +20,16 @@ ABLATIONS = {
     "sigma 0.5": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5),
     "clip TD <= 0": lambda M: Config.for_method("paper", behaviours=M, td_target_clip=0.0),
     "sigma 0.5 + clip": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5, td_target_clip=0.0),
-    "bias removal on the paper's stage 1": lambda M: Config.for_method(
-        "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, restart_checks=(), retrain_attempts=0),
-    "sigma 0.5 + clip + bias removal": lambda M: Config.for_method(
-        "bias-removal", behaviours=M, restart_checks=(), retrain_attempts=0),
+    "bias removal (float32) on the paper's stage 1": lambda M: Config.for_method(
+        "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, restart_checks=(), retrain_attempts=0,
+        **FLOAT32_PROBES),
+    "sigma 0.5 + clip + bias removal (float32)": lambda M: Config.for_method(
+        "bias-removal", behaviours=M, restart_checks=(), retrain_attempts=0, **FLOAT32_PROBES),
     "... + restarts on the capture check": lambda M: Config.for_method("bias-removal", behaviours=M,
-                                                                       retrain_attempts=0),
-    "... + retrain failed self-checks": lambda M: Config.for_method("bias-removal", behaviours=M),
+                                                                       retrain_attempts=0, **FLOAT32_PROBES),
+    "... + retrain failed self-checks": lambda M: Config.for_method("bias-removal", behaviours=M, **FLOAT32_PROBES),
+    "... + float64 probes and certified self-check (= bias-removal)": lambda M: Config.for_method(
+        "bias-removal", behaviours=M),
 }
 
 
@@ -35,8 +42,9 @@ def ablation_config(name: str, behaviours: int) -> Config:
 def ablation_row(result) -> dict:
     """Per-variant figures: share of learners whose learned policy mu(s) captures the state (>= 90 %
     of random starts) after its first training, share whose final controller captures, that end
-    within 1e-3 of a true fixed point with steady |u| < 1e-3 (from >= 90 % of starts, and from
-    x0 = [0.2, 1.8]), each as a share with its 99 % Wilson interval, and the wall time."""
+    within 1e-3 of a true fixed point with steady |u| < 1e-3 ("precise") and within 1e-9 with
+    steady |u| < 1e-12 ("exact"), from >= 90 % of starts and from x0 = [0.2, 1.8], each as a share
+    with its 99 % Wilson interval, and the wall time."""
     final = result.final
     policy_final = final
     if isinstance(result, BiasRemovalResult) and result.first_attempt_policy_capture is not None:
@@ -44,7 +52,10 @@ def ablation_row(result) -> dict:
     row = {}
     for name, flags in (("policy capture", captures(policy_final)), ("capture", captures(final)),
                         ("precise", precise(final)),
-                        ("precise from x0", precise_from_reference_start(final, result.task.system))):
+                        ("precise from x0", precise_from_reference_start(final, result.task.system)),
+                        ("exact", exact(final)),
+                        ("exact from x0", precise_from_reference_start(final, result.task.system, EXACT_DISTANCE,
+                                                                       EXACT_INPUT))):
         row[name] = share_confidence_interval(flags)
     row["wall_time_s"] = result.wall_time_s
     return row

@@ -1,4 +1,5 @@
-"""The runs the book shows, defined once so that every chapter reads the same cached results."""
+"""The runs the book shows, defined once so that every chapter reads the same cached results.
+They train on every core available (:func:`~chaos_naf.runs.parallel.train_in_parallel`)."""
 from __future__ import annotations
 
 from ..ours.methods import Config
@@ -12,9 +13,8 @@ BOOK_SEEDS = tuple(range(100))
 
 
 def paper_config() -> Config:
-    """The paper's Algorithm 1 with its defaults, 40 behaviours (M is not in the paper; the
-    capture fraction has settled by then, and 40 keeps the book's build within its budget)."""
-    return Config.for_method("paper", behaviours=40)
+    """The paper's Algorithm 1 with its defaults, M = 60 behaviours (M is not in the paper)."""
+    return Config.for_method("paper")
 
 
 def improved_config() -> Config:
@@ -24,9 +24,9 @@ def improved_config() -> Config:
 
 def paper_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
     """The paper's method for the 100 book learners (no progress output: the book's pages stay clean)."""
-    return cached_train(paper_config(), BOOK_SEEDS, cache_dir, progress)
+    return cached_train(paper_config(), BOOK_SEEDS, cache_dir, progress, workers=None)
 
 
 def improved_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
     """Our ``bias-removal`` method for the 100 book learners."""
-    return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress)
+    return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress, workers=None)

@@ -11,10 +11,12 @@ A bad flag or value exits with status 2 and one line ``chaos-naf: error: ...`` o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -22,7 +24,8 @@ import numpy as np
 
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.files import dumps_json
-from .run_folder import RunFolderError, aggregate, check_out_dir, read_summary, write_run
+from .run_folder import (RunFolderError, aggregate, check_evaluation_fits, check_out_dir, load_controllers,
+                         read_summary, write_run)
 
 __all__ = ["main", "build_parser"]
 
@@ -133,20 +136,41 @@ def build_parser() -> argparse.ArgumentParser:
     method_lines = "\n".join(f"  {name:<14}{method.description}" for name, method in METHODS.items())
     implied = "\n".join(f"  {name:<14}" + ", ".join(f"{k}={v}" for k, v in values.items())
                         for name, values in METHOD_SETTINGS.items() if values)
+    from ..ours.systems_registry import SYSTEMS, UNITS
+
+    system_lines = "\n".join(
+        f"  {name:<14}{spec.description}; units {spec.units}"
+        + "".join(f"\n  {'':<14}{method}: " + ", ".join(f"{k}={v}" for k, v in extra.items())
+                  for method, extra in spec.method_settings.items())
+        for name, spec in SYSTEMS.items())
     train = commands.add_parser(
         "train", help="train E learners with Algorithm 1 and write their controllers",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train E independent learners (seeds S..S+E-1) with Algorithm 1 and write DIR/history.npz, "
-                    "DIR/controllers/learner_XXX.pt and DIR/summary.json.",
-        epilog=f"methods (--method):\n{method_lines}\n\nsettings a method implies unless given:\n{implied}")
-    train.add_argument("--learners", "-E", type=_positive_int, metavar="E", default=1, help="number of learners E (default 1)")
+                    "DIR/controllers/learner_XXX.pt and DIR/summary.json; while it runs, DIR.progress.csv "
+                    "beside DIR gains one row per learner per behaviour (moved to DIR/progress.csv at the end).",
+        epilog=f"methods (--method):\n{method_lines}\n\nsettings a method implies unless given:\n{implied}"
+               f"\n\nsystems (--system), with the book's settings for each, used unless a flag is given:"
+               f"\n{system_lines}\n\n--units D: the learner sees the plant in units of D, z = (x - x_hat_f) / h "
+               "(chapter 8); flags stay in the plant's units.\n\n--config RUN/summary.json trains the recorded "
+               "run again (its system, method, settings and seeds; the same histories, bit for bit); a flag "
+               "given changes that setting.")
+    train.add_argument("--learners", "-E", type=_positive_int, metavar="E",
+                       help="number of learners E (default 1, or the recorded run's with --config)")
     train.add_argument("--episodes", "-M", type=_positive_int, metavar="M",
                        help=f"behaviours M (default {Config.behaviours}, or the method's setting below)")
-    train.add_argument("--seed", "-S", type=_nonnegative_int, metavar="S", default=0, help="first seed S (default 0)")
+    train.add_argument("--seed", "-S", type=_nonnegative_int, metavar="S",
+                       help="first seed S (default 0, or the recorded run's with --config)")
     train.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist, "
                                                                                "or be empty)")
     train.add_argument("--overwrite", action="store_true", help="replace an existing non-empty DIR")
-    train.add_argument("--method", choices=list(METHODS), default="paper", help="training method (default paper)")
+    train.add_argument("--method", choices=list(METHODS), help="training method (default paper)")
+    train.add_argument("--system", choices=list(SYSTEMS),
+                       help="the plant (default gumowski-mira, the paper's; see below)")
+    train.add_argument("--units", choices=list(UNITS),
+                       help="the units the learner sees the plant in (default: the system's, see below)")
+    train.add_argument("--config", type=Path, metavar="SUMMARY",
+                       help="repeat the run recorded in SUMMARY (a summary.json, or its folder)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     learning = train.add_argument_group("learning (Sec. IV; defaults are the paper's)")
     learning.add_argument("--sigma", dest="ou_sigma", type=_nonnegative, metavar="SIGMA",
@@ -188,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _config_from(args, **fixed) -> Config:
+def _config_from(args, base: dict | None = None, recorded: dict | None = None, **fixed) -> Config:
+    """The config of the flags given: the method's settings, then ``base`` (a system's settings),
+    then the flags. With ``recorded`` (a summary's config), that config, then the flags."""
     fields = ("eps", "p", "region_seed", "observe_initial", "observe_steps", "region_half_width", "ou_sigma",
               "ou_theta", "steps_per_behaviour", "update_interval", "updates_per_round", "learning_rate",
               "batch_size", "gamma", "eval_starts", "final_eval_starts", "probe_steps", "retrain_attempts",
@@ -203,9 +229,88 @@ def _config_from(args, **fixed) -> Config:
     if clip is not _UNSET:
         changes["td_target_clip"] = clip
     try:
-        return Config.for_method(method, **changes)   # the method's settings, then the flags given
-    except ValueError as error:
+        if recorded is not None:
+            return Config.from_dict({**recorded, **changes})
+        # the method's settings, then the system's, then the flags given
+        return Config.for_method(method, **{**(base or {}), **changes})
+    except (TypeError, ValueError) as error:
         raise CliError(f"invalid configuration: {error}") from None
+
+
+def _recorded_run(path: Path) -> dict:
+    """The summary.json that ``train --config`` repeats (a summary file or its run folder), checked
+    for what a repeat needs: config, seeds, system."""
+    folder = path
+    if path.is_file():
+        if path.name != "summary.json":
+            raise CliError(f"--config {str(path)!r}: expected a run's summary.json or its folder")
+        folder = path.parent
+    summary = read_summary(folder)
+    where = str(folder / "summary.json")
+    config, seeds, system = summary.get("config"), summary.get("seeds"), summary.get("system")
+    if not isinstance(config, dict) or not config:
+        raise CliError(f"--config {where!r} records no config")
+    if not (isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)):
+        raise CliError(f"--config {where!r} records no list of seeds")
+    if not isinstance(system, dict) or "name" not in system:
+        raise CliError(f"--config {where!r} records no system")
+    return summary
+
+
+def _seeds_from(args, recorded: list | None) -> list[int]:
+    """Seeds S..S+E-1 of the flags; with a recorded run, its seeds unless -E or -S is given."""
+    if recorded is not None and args.learners is None and args.seed is None:
+        return list(recorded)
+    start = args.seed if args.seed is not None else (recorded[0] if recorded else 0)
+    count = args.learners if args.learners is not None else (len(recorded) if recorded else 1)
+    return list(range(start, start + count))
+
+
+def _train_setup(args):
+    """What ``train`` trains: ``(config, build, system name, recorded seeds or None)``, the config
+    from the flags and the system's settings, or from the run recorded in ``--config`` with the
+    flags given on top; ``build()`` estimates the region and returns ``(learner config, task)``."""
+    from ..ours import systems_registry as registry
+    from ..paper.task import make_task
+
+    if args.config is not None:
+        summary = _recorded_run(args.config)
+        recorded = summary["config"]
+        try:
+            spec, units = registry.spec_for_record(summary["system"])
+        except ValueError as error:
+            raise CliError(f"--config: {error}") from None
+        for flag, given, was in (("--method", args.method, recorded.get("method", "paper")),
+                                 ("--system", args.system, spec.name), ("--units", args.units, units)):
+            if given is not None and given != was:
+                raise CliError(f"{flag} {given} differs from the recorded run's {was}; drop --config to train "
+                               "another run")
+        config = _config_from(args, recorded=recorded, behaviours=args.episodes)
+        try:
+            system = registry.system_from_record(summary["system"])
+        except (TypeError, ValueError) as error:
+            raise CliError(f"--config: cannot rebuild the recorded system: {error}") from None
+
+        def build():
+            try:
+                return config, make_task(config, system=system)
+            except ValueError as error:  # e.g. no state satisfied Eq. (2)
+                raise CliError(f"invalid configuration: {error}") from None
+
+        return config, build, spec.name, summary["seeds"]
+    name = args.system or "gumowski-mira"
+    spec = registry.SYSTEMS[name]
+    method = args.method or "paper"
+    plant_config = _config_from(args, base={**spec.settings, **spec.method_settings.get(method, {})},
+                                behaviours=args.episodes, method=method)
+
+    def build():
+        try:
+            return registry.build_task(name, plant_config, args.units)
+        except ValueError as error:  # e.g. no state satisfied Eq. (2)
+            raise CliError(f"invalid configuration: {error}") from None
+
+    return plant_config, build, name, None
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -252,8 +357,10 @@ def _cmd_estimate(args) -> int:
 
 
 def _cmd_train(args) -> int:
+    from .progress_log import CsvProgressLog
+
     out: Path = args.out
-    config = _config_from(args, behaviours=args.episodes, method=args.method)
+    config, build, system_name, recorded_seeds = _train_setup(args)
     if config.device != "cpu":
         import torch
         device = torch.device(config.device)
@@ -261,16 +368,37 @@ def _cmd_train(args) -> int:
             raise CliError(f"--device {config.device!r}: torch sees no CUDA GPU here; use cpu")
         if device.type not in ("cuda", "cpu"):
             raise CliError(f"--device {config.device!r} is not supported; use cpu or cuda")
+        if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+            raise CliError(f"--device {config.device!r}: torch sees {torch.cuda.device_count()} CUDA GPU(s) here "
+                           f"(cuda:0..cuda:{torch.cuda.device_count() - 1})")
+        if device.type == "cpu" and device.index not in (None, 0):
+            raise CliError(f"--device {config.device!r}: the CPU device is cpu (or cpu:0)")
     check_out_dir(out, args.overwrite)
-    seeds = list(range(args.seed, args.seed + args.learners))
+    _check_fits_memory(config, args.learners or len(recorded_seeds or ()) or 1)
+    seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
+    config, task = build()
 
     from ..ours.methods import train
 
-    result = train(config, seeds, progress=not args.quiet)  # train() runs torch on one CPU thread
-    summary = write_run(result, out)
+    # DIR appears only when the run is done (write_run): the progress CSV lives beside it meanwhile
+    absolute = out.resolve()
+    absolute.parent.mkdir(parents=True, exist_ok=True)
+    progress_path = absolute.with_name(absolute.name + ".progress.csv")
+    try:
+        log = CsvProgressLog(progress_path, seeds)
+    except OSError as error:
+        raise CliError(f"cannot write the progress log {str(progress_path)!r}: {error}") from None
+    print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} behaviours; "
+          f"progress: {os.path.relpath(progress_path)}", flush=True)
+    result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log])  # torch on one CPU thread
+    summary = write_run(result, out, overwrite=args.overwrite)
+    try:
+        os.replace(progress_path, absolute / "progress.csv")
+    except OSError as error:  # e.g. removed while the run trained: the run itself is written
+        print(f"{PROG}: warning: could not move the progress log into {out}: {error}", file=sys.stderr)
     mean, ci99 = summary["mean"], summary["ci99"]
-    print(f"wrote {out}/summary.json, {out}/history.npz and {len(seeds)} controller(s) in {out}/controllers "
-          f"({result.wall_time_s:.1f} s)")
+    print(f"wrote {out}/summary.json, {out}/history.npz, {out}/progress.csv and {len(seeds)} controller(s) in "
+          f"{out}/controllers ({result.wall_time_s:.1f} s)")
     lo_hi = ci99["capture_fraction"]
     print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
           + (f" (99% CI {lo_hi[0]:.3f}..{lo_hi[1]:.3f})" if lo_hi else "")
@@ -309,28 +437,27 @@ def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> 
 
 
 def _cmd_evaluate(args) -> int:
-    from ..paper.controller import Controller, ControllerFileError
+    from ..ours.systems_registry import system_from_record
     from ..paper.evaluation import random_starts
-    from ..paper.systems import GumowskiMira
 
     folder: Path = args.dir
     summary = read_summary(folder)
-    controllers = []
-    for row in summary["learners"]:
-        try:
-            controllers.append((row, Controller.load(folder / row["controller"])))
-        except ControllerFileError as error:
-            raise CliError(str(error)) from None
     config_data = summary.get("config") or {}
     try:
         config = Config.from_dict(config_data) if config_data else Config()
     except (TypeError, ValueError) as error:
         raise CliError(f"the config in {str(folder / 'summary.json')!r} is invalid: {error}") from None
-    parameters = (summary.get("system") or {}).get("parameters") or {"b": config.b, "eta": config.eta}
+    record = dict(summary.get("system") or {})
+    record.setdefault("name", "gumowski-mira")   # the one map of the first summaries
+    if not record.get("parameters") and record["name"] == "gumowski-mira":
+        record["parameters"] = {"b": config.b, "eta": config.eta}
     try:
-        system = GumowskiMira(**parameters)
+        system = system_from_record(record)   # the plant it trained on, rescaled if it was
     except (TypeError, ValueError) as error:
-        raise CliError(f"the system parameters in summary.json are invalid: {error}") from None
+        raise CliError(f"the system in summary.json is invalid: {error}") from None
+    # every controller file from inside the folder, checked against the system, before any work
+    controllers = load_controllers(folder, summary, system)
+    check_evaluation_fits(args.starts, system)
     steps = args.steps or config.steps_per_behaviour
     generator = np.random.default_rng(args.seed)
     starts = random_starts(system, [generator], args.starts, config.init_low, config.init_high,
@@ -390,27 +517,110 @@ def _print_table(data: dict) -> None:
 COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status (0, 2 for bad input, 130 on Ctrl-C)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (what batch schedulers send) or SIGHUP, raised where the process is, so that the
+    cleanup of Ctrl-C runs; the exit status is 128 + the signal's number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_as_interrupts():
+    """While the command runs: SIGTERM and SIGHUP raise :class:`_Terminated` and SIGINT raises
+    ``KeyboardInterrupt``, each once: a repeat while the cleanup runs is ignored, so the cleanup
+    finishes. Signals that are ignored (``nohup``) or handled by someone else are left alone."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = []
+
+    def handler(signum, frame):
+        if raised:
+            return
+        raised.append(signum)
+        raise KeyboardInterrupt() if signum == signal.SIGINT else _Terminated(signum)
+
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP", "SIGINT"):
+        signum = getattr(signal, name, None)
+        if signum is None:
+            continue
+        current = signal.getsignal(signum)
+        if current is signal.SIG_IGN or (signum == signal.SIGINT and current is not signal.default_int_handler):
+            continue
+        previous[signum] = current
+        signal.signal(signum, handler)
     try:
+        yield
+    finally:
+        for signum, current in previous.items():
+            signal.signal(signum, current if current is not None else signal.SIG_DFL)
+
+
+def _check_fits_memory(config: Config, n_learners: int) -> None:
+    """Refuse a learner count whose arrays cannot be allocated, before anything is allocated."""
+    try:
+        config.check_memory(n_learners, name="--learners")
+    except ValueError as error:
+        raise CliError(str(error)) from None
+
+
+def _checked_seeds(seeds) -> list[int]:
+    """The seeds of the run (from the flags or a recorded summary), refused unless distinct integers >= 0."""
+    from ..paper.validation import check_seeds
+
+    try:
+        return check_seeds(seeds)
+    except ValueError as error:
+        raise CliError(f"invalid seeds: {error}") from None
+
+
+def _one_line(message) -> str:
+    return " ".join(str(message).split())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status: 0, 2 for bad input (one line
+    ``chaos-naf: error: ...`` on stderr, nothing written), 130 on Ctrl-C, 143 on SIGTERM (129 on
+    SIGHUP), after removing what the interrupted command had begun to write."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    with _signals_as_interrupts(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", module=r"torch(\.|$)")   # torch's notices are not ours to print
         try:
-            args = parser.parse_args(argv)
-        except SystemExit as stop:  # --help and --version
-            return int(stop.code or 0) if not isinstance(stop.code, str) else 2
-        return COMMANDS[args.command](args)
-    except (CliError, RunFolderError) as error:
-        message = " ".join(str(error).split())
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. `chaos-naf estimate --json | head -c 100`
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return 1
+            parser = build_parser()
+            try:
+                args = parser.parse_args(argv)
+            except SystemExit as stop:  # --help and --version
+                return int(stop.code or 0) if not isinstance(stop.code, str) else 2
+            return COMMANDS[args.command](args)
+        except (CliError, RunFolderError) as error:
+            print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
+            return 2
+        except _Terminated as stop:
+            print(f"{PROG}: terminated by signal {stop.signum}", file=sys.stderr)
+            return 128 + stop.signum
+        except KeyboardInterrupt:
+            print(f"{PROG}: interrupted", file=sys.stderr)
+            return 130
+        except MemoryError as error:
+            print(f"{PROG}: error: out of memory ({_one_line(error) or 'an allocation failed'}); use smaller "
+                  f"settings (fewer learners, starts, steps or observations)", file=sys.stderr)
+            return 2
+        except RuntimeError as error:   # torch's allocator reports memory as a RuntimeError
+            if "allocate" not in str(error):
+                raise
+            print(f"{PROG}: error: out of memory ({_one_line(error)[:200]}); use smaller settings (fewer "
+                  f"learners, starts, steps or observations)", file=sys.stderr)
+            return 2
+        except BrokenPipeError:  # e.g. `chaos-naf estimate --json | head -c 100`
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            return 1
 
 
 if __name__ == "__main__":

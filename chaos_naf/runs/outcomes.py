@@ -3,8 +3,9 @@ each defined once.
 
 * :func:`mean_confidence_interval` — the Student-t interval of a mean (Fig. 6's band), NaN-aware;
 * :func:`share_confidence_interval` — the Wilson interval of a share of learners (inside [0, 1]);
-* :data:`CAPTURE_SHARE`, :data:`PRECISION`, :func:`captures`, :func:`precise` — when a learner
-  "captures" the state and when it is "precise": the criteria of chapters 5 and 6 and the ablations.
+* :data:`CAPTURE_SHARE`, :data:`PRECISION`, :func:`captures`, :func:`precise`, :func:`exact` — when
+  a learner "captures" the state, when it is "precise" (1e-3) and "exact" (1e-9 with |u| < 1e-12):
+  the criteria of chapters 5 and 6 and the ablations.
 """
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ import numpy as np
 
 from ..paper.evaluation import true_fixed_points_or_none
 
-__all__ = ["mean_confidence_interval", "share_confidence_interval", "CAPTURE_SHARE", "PRECISION", "captures",
-           "precise", "precise_from_reference_start"]
+__all__ = ["mean_confidence_interval", "share_confidence_interval", "CAPTURE_SHARE", "PRECISION", "EXACT_DISTANCE",
+           "EXACT_INPUT", "captures", "precise", "exact", "precise_from_reference_start"]
 
 #: A learner captures the state when its greedy loop ends in D from at least this share of starts.
 CAPTURE_SHARE = 0.9
@@ -22,27 +23,40 @@ CAPTURE_SHARE = 0.9
 #: fixed point (ground truth, for checking only) and the steady input is below PRECISION too.
 PRECISION = 1e-3
 
+#: A learner is exact when it ends within EXACT_DISTANCE of a true fixed point with a steady input
+#: below EXACT_INPUT: the float64 bias removal's goal, the precision of OGY with the true model.
+EXACT_DISTANCE, EXACT_INPUT = 1e-9, 1e-12
+
 
 def captures(final: dict) -> np.ndarray:
     """Per learner (E,): the loop ends in D from >= :data:`CAPTURE_SHARE` of the random starts."""
     return np.asarray(final["capture_fraction"]) >= CAPTURE_SHARE
 
 
-def precise(final: dict, precision: float = PRECISION) -> np.ndarray:
-    """Per learner (E,): captures, ends within ``precision`` of a true fixed point, steady |u| < ``precision``."""
+def precise(final: dict, precision: float = PRECISION, steady_input: float | None = None) -> np.ndarray:
+    """Per learner (E,): captures, ends within ``precision`` of a true fixed point, steady |u| below
+    ``steady_input`` (default: ``precision``)."""
+    steady_input = precision if steady_input is None else steady_input
     return captures(final) & (np.nan_to_num(final["final_distance_to_true_fixed_point"], nan=np.inf) < precision) \
-        & (np.nan_to_num(final["steady_abs_u"], nan=np.inf) < precision)
+        & (np.nan_to_num(final["steady_abs_u"], nan=np.inf) < steady_input)
 
 
-def precise_from_reference_start(final: dict, system, precision: float = PRECISION) -> np.ndarray:
+def exact(final: dict) -> np.ndarray:
+    """Per learner (E,): :func:`precise` at :data:`EXACT_DISTANCE` with steady |u| < :data:`EXACT_INPUT`."""
+    return precise(final, EXACT_DISTANCE, EXACT_INPUT)
+
+
+def precise_from_reference_start(final: dict, system, precision: float = PRECISION,
+                                 steady_input: float | None = None) -> np.ndarray:
     """Per learner (E,): from the system's reference start (Fig. 7's x0) the state ends within
-    ``precision`` of a true fixed point with a final |u| < ``precision``."""
+    ``precision`` of a true fixed point with a final |u| below ``steady_input`` (default ``precision``)."""
+    steady_input = precision if steady_input is None else steady_input
     truth = true_fixed_points_or_none(system)
     if truth is None:
         raise ValueError(f"{type(system).__name__} does not know its fixed points")
     ends = np.asarray(final["paper_start_final_state"])
     distance = np.linalg.norm(ends[:, None, :] - truth[None], axis=-1).min(axis=1)
-    return (distance < precision) & (np.abs(final["paper_start_final_input"]).max(axis=1) < precision)
+    return (distance < precision) & (np.abs(final["paper_start_final_input"]).max(axis=1) < steady_input)
 
 
 def share_confidence_interval(flags, confidence: float = 0.99) -> tuple[float, float, float]:

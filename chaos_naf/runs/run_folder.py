@@ -10,25 +10,56 @@
 A folder is written as a temporary sibling and renamed into place at the end (:func:`write_run`),
 so an interrupted run leaves no half-written folder. :class:`RunFolderError` (a ``ValueError``)
 reports a problem with a folder in one line.
+
+What a run folder promises:
+
+* :func:`check_out_dir` refuses, before any training, an output folder that cannot hold a run:
+  an empty name, the working folder or one of its parents, the package or one of its parents or a
+  folder inside it, the home folder, a symbolic link, an existing non-folder (a file, a device, a
+  pipe), a mount point (another filesystem: it cannot be renamed), a non-empty folder without
+  ``--overwrite``, and a place where a real probe (a folder created, written, renamed and removed
+  beside the target) fails, whatever ``os.access`` says;
+* temporary siblings are named ``.DIR.tmp-HOST-PID-RANDOM`` (the run being written) and
+  ``.DIR.old-HOST-PID-RANDOM`` (the replaced run while the new one is moved in); those of this host
+  whose process is gone are removed by the next check of the same target (a replaced run whose
+  successor never arrived is restored first);
+* :func:`write_run` publishes with signals held back: the old folder is renamed aside only after
+  the new one is complete, and restored if the new one cannot be moved in; a finished run that
+  cannot be moved in is kept, visible, as ``DIR.unpublished-...`` and the error names it;
+* :func:`path_inside` resolves a path a summary names against its run folder and refuses an
+  absolute one or one that leaves the folder (``..``, symbolic links), so ``evaluate`` reads only
+  files inside the folder.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
+import secrets
 import shutil
-import tempfile
-from pathlib import Path
+import signal
+import stat
+import threading
+import time
+from pathlib import Path, PurePath
 
 import numpy as np
 
 from .. import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
-from ..paper.files import dumps_json, usual_mode, write_text_atomically
+from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, write_text_atomically
 from .outcomes import mean_confidence_interval
 
 __all__ = ["RunFolderError", "FINAL_METRICS", "check_out_dir", "write_run", "read_summary", "learner_rows",
-           "aggregate", "SUMMARY_FORMAT"]
+           "aggregate", "SUMMARY_FORMAT", "path_inside", "load_controllers", "remove_stale_temporaries",
+           "MAX_SUMMARY_BYTES", "check_evaluation_fits"]
+
+#: The largest summary.json ``evaluate`` reads (a 100-learner summary is well under a megabyte).
+MAX_SUMMARY_BYTES = 64 * 2 ** 20
+
+_PACKAGE = Path(__file__).resolve().parent.parent
 
 SUMMARY_FORMAT = "chaos_naf.training"
 
@@ -59,36 +90,215 @@ def aggregate(rows: list[dict], keys) -> tuple[dict, dict, dict]:
     return mean, ci, count
 
 
-def check_out_dir(out: Path, overwrite: bool) -> None:
-    """Refuse an output folder that exists and is not a folder, is not empty (without ``overwrite``)
-    or cannot be created."""
-    if out.exists() and not out.is_dir():
-        raise RunFolderError(f"--out {str(out)!r} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise RunFolderError(f"--out {str(out)!r} exists and is not empty; pass --overwrite to replace it")
-    parent = out.resolve().parent
-    probe = parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise RunFolderError(f"--out {str(out)!r}: cannot create it ({str(probe)!r} is not a folder)")
-    if not os.access(probe, os.W_OK):
-        raise RunFolderError(f"--out {str(out)!r}: cannot create it (no write permission in {str(probe)!r})")
+_SIBLING = re.compile(rf"^\.(?P<name>.+)\.(?P<kind>tmp|old|probe)-{OWNER_TAG}$")
+
+#: Temporary folders this process is writing now (never stale).
+_ACTIVE: set[str] = set()
 
 
-def _publish(temporary: Path, out: Path) -> None:
-    """Move the finished ``temporary`` folder to ``out`` (replacing an existing one)."""
-    if out.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.rename(out, trash / out.name)
+def _kind_of(path: Path) -> str:
+    mode = os.lstat(path).st_mode
+    for test, kind in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISREG, "a file"), (stat.S_ISCHR, "a device"),
+                       (stat.S_ISBLK, "a device"), (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a folder"
+
+
+def remove_stale_temporaries(target: Path) -> list[Path]:
+    """Remove the temporary siblings of ``target`` (``.NAME.tmp-*``, ``.NAME.old-*``, ``.NAME.probe-*``)
+    that runs on this host left when they were killed (their process is gone). A replaced run
+    whose successor never arrived (``.NAME.old-*`` while NAME is missing) is renamed back to NAME.
+    Returns what was removed or restored."""
+    target = Path(target)
+    try:
+        entries = sorted(target.parent.iterdir())
+    except OSError:
+        return []
+    stale = []
+    for entry in entries:
+        match = _SIBLING.match(entry.name)
+        if not match or match["name"] != target.name or str(entry) in _ACTIVE:
+            continue
+        pid = int(match["pid"])
+        ours_and_idle = match["host"] == host_name() and pid == os.getpid()   # left by an earlier call
+        if ours_and_idle or owner_is_gone(match["host"], pid):
+            stale.append((match["kind"], entry))
+    done = []
+    for kind, entry in sorted(stale, key=lambda item: item[0] != "old"):   # restore before removing
         try:
+            if kind == "old" and not os.path.lexists(target) and entry.is_dir() and not entry.is_symlink():
+                os.rename(entry, target)
+            elif entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            done.append(entry)
+        except OSError:
+            pass  # not ours to force; the next run tries again
+    return done
+
+
+def _target(out) -> Path:
+    """``out`` as the absolute path a run is written to, refused (one line) when it cannot be one."""
+    if not isinstance(out, (str, os.PathLike)):
+        raise RunFolderError(f"--out must be a folder path; got {type(out).__name__}")
+    text = os.fspath(out)
+    if isinstance(text, bytes) or not text.strip():
+        raise RunFolderError(f"--out must name a folder; got {text!r}")
+    if "\0" in text:
+        raise RunFolderError(f"--out {text!r} contains a NUL character")
+    out = Path(text)
+    if os.path.basename(text.rstrip("/" + os.sep)) in (".", "..") and text.strip() not in (".", "./"):
+        raise RunFolderError(f"--out {text!r} ends in {os.path.basename(text.rstrip('/' + os.sep))!r}, so it names "
+                             f"the folder above, not a folder of its own; name the run's folder")
+    if out.is_symlink():
+        raise RunFolderError(f"--out {text!r} is a symbolic link; name the folder it points to, or another one")
+    real = out.resolve()
+    cwd = Path.cwd().resolve()
+    if real == cwd or real in cwd.parents:
+        raise RunFolderError(f"--out {text!r} is the working folder or one of its parents ({str(real)!r}); "
+                             f"name a new folder for the run")
+    if real == _PACKAGE or real in _PACKAGE.parents or _PACKAGE in real.parents:
+        raise RunFolderError(f"--out {text!r} is the chaos_naf package, one of its parents or a folder inside "
+                             f"it ({str(real)!r}); name a folder elsewhere")
+    try:
+        home = Path.home().resolve()
+    except (RuntimeError, KeyError, OSError):
+        home = None
+    if home is not None and (real == home or real in home.parents):
+        raise RunFolderError(f"--out {text!r} is the home folder or one of its parents; name a new folder")
+    if len(real.name.encode()) > 180:
+        raise RunFolderError(f"--out {text!r}: the folder name is too long (at most 180 bytes, to leave room "
+                             f"for its temporary siblings)")
+    return real
+
+
+def check_out_dir(out, overwrite: bool) -> Path:
+    """Refuse (:class:`RunFolderError`, one line) an output folder that cannot take a run, before
+    anything is trained: see the module's docstring. Removes stale temporary siblings of the same
+    target and returns the absolute path the run will be written to."""
+    real = _target(out)
+    text = os.fspath(out)
+    if os.path.lexists(real):
+        if not real.is_dir():
+            raise RunFolderError(f"--out {text!r} exists and is {_kind_of(real)}, not a folder")
+        if os.path.ismount(real):
+            raise RunFolderError(f"--out {text!r} is a mount point (another filesystem), which cannot be "
+                                 f"replaced; name a folder inside it")
+        try:
+            non_empty = any(real.iterdir())
+        except OSError as error:
+            raise RunFolderError(f"--out {text!r} cannot be read ({error.strerror or error})") from None
+        if non_empty and not overwrite:
+            raise RunFolderError(f"--out {text!r} exists and is not empty; pass --overwrite to replace it")
+        folders = sorted(entry.name for entry in real.iterdir() if entry.is_dir() and entry.name != "controllers")
+        if folders:
+            raise RunFolderError(f"--out {text!r} holds folders other than a run's ({', '.join(folders[:3])}"
+                                 f"{', ...' if len(folders) > 3 else ''}); --overwrite replaces only a run folder "
+                                 f"or a folder of files, so remove it yourself or name another one")
+        parent_mode = os.stat(real.parent)
+        if (parent_mode.st_mode & stat.S_ISVTX and hasattr(os, "geteuid") and os.geteuid() != 0
+                and os.lstat(real).st_uid != os.geteuid() and parent_mode.st_uid != os.geteuid()):
+            raise RunFolderError(f"--out {text!r} belongs to another user in a sticky folder; it cannot be "
+                                 f"replaced")
+    probe_base = real.parent
+    while not os.path.lexists(probe_base):
+        probe_base = probe_base.parent
+    if not probe_base.is_dir():
+        raise RunFolderError(f"--out {text!r}: cannot create it ({str(probe_base)!r} is {_kind_of(probe_base)}, "
+                             f"not a folder)")
+    _probe(probe_base, real.name, text)
+    remove_stale_temporaries(real)
+    return real
+
+
+def _probe(folder: Path, name: str, text: str) -> None:
+    """Create a folder in ``folder``, write and sync a file in it, rename the folder and remove
+    both: what writing a run there takes. A failure is a one-line :class:`RunFolderError`."""
+    probe = folder / f".{name}.probe-{owner_tag()}"
+    moved = probe.with_name(probe.name[:-8] + secrets.token_hex(4))
+    created = []
+    try:
+        os.mkdir(probe)
+        created.append(probe)
+        with open(probe / "probe", "wb") as stream:
+            created.insert(0, probe / "probe")
+            stream.write(b"chaos_naf write probe\n" * 64)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.rename(probe, moved)
+        created = [moved / "probe", moved]
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise RunFolderError(f"--out {text!r}: cannot write a run in {str(folder)!r} ({reason})") from None
+    finally:
+        for path in created:
+            with contextlib.suppress(OSError):
+                path.rmdir() if path.name != "probe" else path.unlink()
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold back SIGINT, SIGTERM and SIGHUP inside the block: one that arrives is recorded and
+    raised again when the block ends, so that the renames of a publication are never cut between
+    the first and the second (Python runs signal handlers in the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        signum = getattr(signal, name, None)
+        current = None if signum is None else signal.getsignal(signum)
+        if current is None or current is signal.SIG_IGN:
+            continue
+        previous[signum] = current
+        signal.signal(signum, lambda received, frame: pending.append(received))
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if pending:
+            signal.raise_signal(pending[0])
+
+
+def _unpublished(temporary: Path, out: Path) -> Path:
+    """Rename a finished run that cannot take its place to a visible sibling (or leave it)."""
+    keep = out.with_name(f"{out.name}.unpublished-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
+    try:
+        os.rename(temporary, keep)
+    except OSError:
+        return temporary
+    return keep
+
+
+def _publish(temporary: Path, out: Path, overwrite: bool = True) -> None:
+    """Move the finished ``temporary`` folder to ``out`` (replacing an existing one when
+    ``overwrite``). The old one is renamed aside only now and restored if the new one cannot
+    follow; a finished run that cannot be moved in is kept as a visible ``OUT.unpublished-...``
+    sibling, named in the error."""
+    with _signals_held():
+        if not overwrite and os.path.lexists(out) and (not out.is_dir() or any(out.iterdir())):
+            keep = _unpublished(temporary, out)
+            raise RunFolderError(f"--out {str(out)!r} appeared while this run trained and is not empty; the "
+                                 f"new run is kept in {str(keep)!r}")
+        trash = None
+        try:
+            if os.path.lexists(out):
+                trash = out.with_name(f".{out.name}.old-{owner_tag()}")
+                os.rename(out, trash)
             os.rename(temporary, out)
-        except BaseException:
-            os.rename(trash / out.name, out)
-            raise
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.rename(temporary, out)
+        except OSError as error:
+            if trash is not None and not os.path.lexists(out):
+                with contextlib.suppress(OSError):
+                    os.rename(trash, out)
+            keep = _unpublished(temporary, out)
+            raise RunFolderError(f"could not move the finished run into {str(out)!r} "
+                                 f"({error.strerror or error}); it is kept in {str(keep)!r}") from None
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
 
 
 def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
@@ -111,14 +321,36 @@ def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
     return rows
 
 
-def write_run(result: TrainingResult, out: Path) -> dict:
-    """Write ``result`` as a run folder ``out`` (through a temporary sibling renamed at the end).
-    Returns the summary."""
+def write_run(result: TrainingResult, out, *, overwrite: bool = True) -> dict:
+    """Write ``result`` as a run folder ``out`` (through a temporary sibling ``.OUT.tmp-HOST-PID-RANDOM``
+    renamed at the end, see :func:`_publish`); an existing ``out`` is replaced when ``overwrite``
+    (else a non-empty one that appeared meanwhile keeps the new run aside). Returns the summary."""
     config, seeds = result.config, list(result.seeds)
-    out.resolve().parent.mkdir(parents=True, exist_ok=True)
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
+    out = _target(out)
+    if os.path.lexists(out) and not out.is_dir():
+        raise RunFolderError(f"--out {str(out)!r} exists and is {_kind_of(out)}, not a folder")
+    missing = []
+    folder = out.parent
+    while not os.path.lexists(folder):
+        missing.append(folder)
+        folder = folder.parent
+    temporary = out.with_name(f".{out.name}.tmp-{owner_tag()}")
+    _ACTIVE.add(str(temporary))
     try:
-        os.chmod(temporary, usual_mode(0o777))  # mkdtemp makes 0700; give DIR the usual permissions
+        summary = _write_folder(result, config, seeds, temporary, missing)
+        _publish(temporary, out, overwrite)
+    finally:
+        _ACTIVE.discard(str(temporary))
+    return summary
+
+
+def _write_folder(result, config, seeds, temporary: Path, missing: list) -> dict:
+    """Write the run into ``temporary`` (creating the ``missing`` parents); on any failure or
+    interruption remove what was made."""
+    try:
+        for folder in reversed(missing):
+            os.mkdir(folder)
+        os.mkdir(temporary)   # the usual mode (0777 less the umask), like the folder it becomes
         (temporary / "controllers").mkdir()
         np.savez(temporary / "history.npz", **{k: np.asarray(v) for k, v in result.history.items()})
         names = []
@@ -158,28 +390,111 @@ def write_run(result: TrainingResult, out: Path) -> dict:
                                "ci99_high": [None if s[1] is None else s[1][1] for s in curve_stats]},
         }
         write_text_atomically(temporary / "summary.json", dumps_json(summary, indent=2) + "\n")
-        _publish(temporary, out)
     except BaseException:
         shutil.rmtree(temporary, ignore_errors=True)
+        for folder in missing:
+            with contextlib.suppress(OSError):
+                folder.rmdir()
         raise
     return summary
 
 
-def read_summary(folder: Path) -> dict:
-    """The ``summary.json`` of a run folder, checked for what ``evaluate`` needs."""
-    path = folder / "summary.json"
+def path_inside(folder, relative, what: str = "path") -> Path:
+    """``folder / relative`` with every symbolic link resolved, refused (:class:`RunFolderError`)
+    when ``relative`` is not a non-empty relative path or resolves outside ``folder``."""
+    root = Path(folder).resolve()
+    if not isinstance(relative, str) or not relative.strip() or "\0" in relative:
+        raise RunFolderError(f"{what} {relative!r} in {str(folder)!r} is not a relative file path")
+    if PurePath(relative).is_absolute() or relative.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", relative):
+        raise RunFolderError(f"{what} {relative!r} in {str(folder)!r} is absolute; a run folder names only "
+                             f"files inside itself")
+    resolved = (root / relative).resolve()
+    if resolved != root and root not in resolved.parents:
+        raise RunFolderError(f"{what} {relative!r} leads outside the run folder {str(folder)!r} "
+                             f"(to {str(resolved)!r}); a run folder names only files inside itself")
+    return resolved
+
+
+def read_summary(folder) -> dict:
+    """The ``summary.json`` of a run folder, checked for what ``evaluate`` needs: a JSON object
+    (at most :data:`MAX_SUMMARY_BYTES`, inside the folder) with a non-empty list of learners, each
+    naming its controller file by a relative path, and a ``config`` and ``system`` that are
+    objects when present."""
+    folder = Path(folder)
     if not folder.is_dir():
         raise RunFolderError(f"DIR {str(folder)!r} is not a folder (expected one written by 'chaos-naf train')")
-    if not path.is_file():
+    path = folder / "summary.json"
+    if not os.path.lexists(path):
         raise RunFolderError(f"{str(path)!r} does not exist (expected a folder written by 'chaos-naf train')")
+    real = path_inside(folder, "summary.json", "summary file")
+    if not real.is_file():
+        raise RunFolderError(f"{str(path)!r} is not a file (expected a folder written by 'chaos-naf train')")
     try:
-        summary = json.loads(path.read_text())
+        if real.stat().st_size > MAX_SUMMARY_BYTES:
+            raise ValueError(f"larger than {MAX_SUMMARY_BYTES // 2 ** 20} MiB")
+        summary = json.loads(real.read_text(encoding="utf-8"))
+        if not isinstance(summary, dict):
+            raise ValueError("not a JSON object")
         learners = summary["learners"]
         if not isinstance(learners, list) or not learners:
             raise ValueError("no learners")
         for row in learners:
-            if not isinstance(row.get("controller"), str):
+            if not isinstance(row, dict) or not isinstance(row.get("controller"), str):
                 raise ValueError("a learner without a controller path")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-        raise RunFolderError(f"{str(path)!r} is not a valid training summary ({error})") from None
+        for key in ("config", "system"):
+            if summary.get(key) is not None and not isinstance(summary[key], dict):
+                raise ValueError(f"{key!r} is not an object")
+        system = summary.get("system") or {}
+        if system.get("parameters") is not None and not isinstance(system["parameters"], dict):
+            raise ValueError("the system's 'parameters' are not an object")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+        reason = " ".join(str(error).split())[:300]
+        raise RunFolderError(f"{str(path)!r} is not a valid training summary ({reason})") from None
     return summary
+
+
+def load_controllers(folder, summary: dict, system) -> list:
+    """``(row, Controller)`` for every learner of ``summary``: each controller file read only from
+    inside ``folder`` (:func:`path_inside`), checked by :meth:`Controller.load` and against
+    ``system``'s state and input dimensions and its recorded reward weights. One-line
+    :class:`RunFolderError` otherwise."""
+    from ..paper.controller import ControllerFileError
+    from ..paper.validation import check_number
+
+    loaded = []
+    for row in summary["learners"]:
+        path = path_inside(folder, row["controller"], "controller path")
+        try:
+            controller = Controller.load(path)
+        except ControllerFileError as error:
+            raise RunFolderError(str(error)) from None
+        where = f"controller file {str(Path(folder) / row['controller'])!r}"
+        if (controller.state_dim, controller.input_dim) != (system.state_dim, system.input_dim):
+            raise RunFolderError(f"{where} controls {controller.state_dim} state(s) with {controller.input_dim} "
+                                 f"input(s), but the run's system {system.name!r} has {system.state_dim} and "
+                                 f"{system.input_dim}")
+        config = controller.metadata.get("config")
+        if config is not None:
+            try:
+                if not isinstance(config, dict):
+                    raise ValueError("its 'config' is not an object")
+                for key in ("m1", "m2", "q"):
+                    if key in config:
+                        check_number(key, config[key], low=0, low_open=True)
+            except ValueError as error:
+                raise RunFolderError(f"{where} has invalid metadata: {error}") from None
+        loaded.append((row, controller))
+    return loaded
+
+
+def check_evaluation_fits(starts: int, system) -> None:
+    """Refuse (:class:`RunFolderError`) a number of closed-loop starts whose arrays cannot fit in
+    this machine's memory, before any is allocated."""
+    from ..paper.config import physical_memory_bytes
+
+    available = physical_memory_bytes()
+    needed = int(starts) * (system.state_dim + system.input_dim + 8) * 8 * 12
+    if available is not None and needed > available:
+        most = available // ((system.state_dim + system.input_dim + 8) * 8 * 12)
+        raise RunFolderError(f"--starts {starts}: the closed loops need about {needed / 2 ** 30:.3g} GiB of memory, "
+                             f"more than the {available / 2 ** 30:.3g} GiB this machine has; use at most {most}")
