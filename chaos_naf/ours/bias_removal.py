@@ -36,7 +36,7 @@ from ..paper.task import make_task
 from .restarts import CaptureCheckRestarts
 
 __all__ = ["ProbeResult", "CurveFit", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
-           "fit_forced_equilibria", "certified_distance",
+           "fit_forced_equilibria", "certified_distance", "FixedPointProbe", "closed_loop_fixed_point",
            "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE", "BiasRemovalResult",
            "biased_act", "train_bias_removal"]
 
@@ -252,10 +252,23 @@ def _fit_each_with_noise(task, probe: ProbeResult) -> list:
     return fits
 
 
-def remove_bias(result, progress: bool = True) -> None:
-    """Steps 1–4 for every learner of a :class:`BiasRemovalResult`, in place: sets ``result.bias``
-    (E, m) and ``result.fixed_point_estimates`` (E, n; NaN where the probes failed, in which case
-    that learner's bias stays 0) and re-evaluates ``result.final``.
+class FixedPointProbe(NamedTuple):
+    """What :func:`closed_loop_fixed_point` found, per learner."""
+
+    estimates: np.ndarray        #: (E, n) the fixed point's estimate (NaN where the probes failed)
+    bias: np.ndarray             #: (E, m) mu(s_hat*), the input the policy applies there (0 where none)
+    noise: np.ndarray            #: (E,) jackknife standard error of the estimate (inf: unknown, float32)
+    curvature: np.ndarray        #: (E,) |u*''|/2 of the fitted forced-equilibrium curve (NaN: unknown)
+    slope: np.ndarray            #: (E,) |u*'| at the estimate (NaN: unknown)
+    history: np.ndarray          #: (E, stages, n) the estimate after every stage
+
+
+def closed_loop_fixed_point(task, network, config, progress: bool = False) -> FixedPointProbe:
+    """Steps 1–3 for E learners of any policy: ``network`` needs ``n_learners`` and
+    ``act(s, precision)`` on transformed states (E, B, n) or (E, n) (a
+    :class:`~chaos_naf.paper.network.NAFEnsemble`, or another agent's policy adapted to it). Uses
+    ``config``'s probe settings (``probe_offsets``, ``probe_spacings``, ``probe_steps``,
+    ``probe_precision``, ``probe_tolerance``, ``probe_refinements``); only black-box runs of the plant.
 
     Stage 1 probes constant offsets ``config.probe_offsets`` (and 0) around the learned policy.
     Each later stage re-probes around the current estimate ``x_hat*``: probe j puts the policy's
@@ -267,10 +280,8 @@ def remove_bias(result, progress: bool = True) -> None:
     know their noise (:func:`fit_forced_equilibria`), and up to ``config.probe_refinements``
     further stages follow, each at a tenth of the previous spacing, for the learners whose
     estimate still moved by more than its own noise; a stage's estimate replaces the previous one
-    only where its noise is smaller. ``result.probe_estimates`` (E, stages, n) keeps every stage's
-    estimates, ``result.fixed_point_noise`` their final standard error.
+    only where its noise is smaller.
     """
-    config, task, network = result.config, result.task, result.network
     precision = config.probe_precision
     E, n, m = network.n_learners, task.system.state_dim, task.system.input_dim
     center = np.asarray(task.region.center)
@@ -336,12 +347,22 @@ def remove_bias(result, progress: bool = True) -> None:
     stages.close()
     valid = np.all(np.isfinite(estimates), axis=1)
     s_star = np.where(valid[:, None], estimates - center, 0.0)
-    result.bias = np.where(valid[:, None], network.act(s_star, precision), 0.0)
-    result.fixed_point_estimates = estimates
-    if precision == "float64":
-        history += [estimates.copy()] * (1 + len(schedule) + refinements - len(history))
-        result.probe_estimates = np.stack(history, axis=1)
-        result.fixed_point_noise, result.curve_curvature, result.curve_slope = noise, curvature, slope
+    bias = np.where(valid[:, None], network.act(s_star, precision), 0.0)
+    history += [estimates.copy()] * (1 + len(schedule) + refinements - len(history))
+    return FixedPointProbe(estimates, bias, noise, curvature, slope, np.stack(history, axis=1))
+
+
+def remove_bias(result, progress: bool = True) -> None:
+    """Step 4 for every learner of a :class:`BiasRemovalResult`, in place: the fixed point from
+    :func:`closed_loop_fixed_point`, then ``u = mu(s) - mu(s_hat*)``. Sets ``result.bias`` (E, m),
+    ``result.fixed_point_estimates`` (E, n; NaN where the probes failed, in which case that
+    learner's bias stays 0), with float64 probes also ``probe_estimates`` (E, stages, n),
+    ``fixed_point_noise``, ``curve_curvature`` and ``curve_slope``, and re-evaluates ``result.final``."""
+    found = closed_loop_fixed_point(result.task, result.network, result.config, progress)
+    result.bias, result.fixed_point_estimates = found.bias, found.estimates
+    if result.config.probe_precision == "float64":
+        result.probe_estimates = found.history
+        result.fixed_point_noise, result.curve_curvature, result.curve_slope = found.noise, found.curvature, found.slope
     result.final = _greedy_with_bias(result)
 
 

@@ -55,14 +55,22 @@ from ..paper.validation import check_seeds
 from .parallel import train_in_parallel
 from .result_arrays import check_result_arrays, result_from_arrays, result_to_arrays
 
-__all__ = ["TRAINING_SOURCES", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
+__all__ = ["TRAINING_SOURCES", "CACHE_LOG", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
            "ENTRY_FORMAT"]
 
 _PACKAGE = Path(__file__).resolve().parent.parent
 
 #: The source files whose code a training run may execute: both method wings and this module.
+#: (kind, read from the cache?) of every cached_train and cached_relearn call of this process, in order
+#: (the book's chapters say how much of their work came from the cache).
+CACHE_LOG: list[tuple[str, bool]] = []
+
+#: Modules of the method wings that no NAF training run imports (another library's agents).
+NOT_TRAINING = ("ours/sb3.py",)
+
 TRAINING_SOURCES = tuple(sorted(p.relative_to(_PACKAGE).as_posix() for wing in ("paper", "ours")
-                                for p in (_PACKAGE / wing).glob("*.py"))) + (
+                                for p in (_PACKAGE / wing).glob("*.py")
+                                if p.relative_to(_PACKAGE).as_posix() not in NOT_TRAINING)) + (
     "runs/cache.py", "runs/parallel.py", "runs/result_arrays.py")
 
 #: Recorded in every entry; an entry of another format is computed again.
@@ -407,7 +415,9 @@ def cached_train(config: Config, seeds: Sequence[int], cache_dir: str | os.PathL
             remove_stale_temporaries_of(path)
             if path.exists():
                 try:
-                    return _load(path, key, config, seeds, system)
+                    result = _load(path, key, config, seeds, system)
+                    CACHE_LOG.append(("train", True))
+                    return result
                 except Exception as error:   # noqa: BLE001 - any damage means: compute it again
                     _warn(f"cached_train: the cache entry {str(path)!r} is damaged ({_reason(error)}); "
                           f"computing it again")
@@ -415,6 +425,7 @@ def cached_train(config: Config, seeds: Sequence[int], cache_dir: str | os.PathL
     result = train_in_parallel(config, seeds, workers=workers, task=task, progress=bool(progress))
     if path is not None:
         _save(result, path, key)
+    CACHE_LOG.append(("train", False))
     return result
 
 
@@ -506,11 +517,14 @@ def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviou
             remove_stale_temporaries_of(path)
             if path.exists():
                 try:
-                    return _load_stages(path, key, plan)
+                    stages = _load_stages(path, key, plan)
+                    CACHE_LOG.append(("relearn", True))
+                    return stages
                 except Exception as error:   # noqa: BLE001 - any damage means: compute it again
                     _warn(f"cached_relearn: the cache entry {str(path)!r} is damaged ({_reason(error)}); "
                           f"computing it again")
     arrays = relearn_arrays(plan, progress)
+    CACHE_LOG.append(("relearn", False))
     if path is not None:
         stored = dict(arrays)
         stored["meta"] = np.array(json.dumps({"format": ENTRY_FORMAT, "key": key, "arrays": _manifest(arrays)}))

@@ -13,13 +13,30 @@ import numpy as np
 from ..paper.evaluation import grid_over_region
 from .outcomes import mean_confidence_interval
 
-__all__ = ["legend", "plot_attractor", "plot_region",
+__all__ = ["book_style", "BOOK_DPI", "TEXT_WIDTH_INCHES", "legend", "plot_attractor", "plot_region",
            "plot_learning_curve", "plot_time_response", "plot_control_map", "ATTRACTOR_GREY",
            "KEPT_ORANGE"]
 
 #: Colours of Fig. 5: uncontrolled states in grey, kept (near-stationary) states in orange.
 ATTRACTOR_GREY = "0.55"
 KEPT_ORANGE = "tab:orange"
+
+
+#: Resolution of the book's figures (pixels per inch of figure size).
+BOOK_DPI = 150
+
+#: The width a figure of the book is drawn at: its text column, about 8 inches on a wide screen.
+TEXT_WIDTH_INCHES = 8.0
+
+
+def book_style() -> None:
+    """Matplotlib settings of the book's chapters: figures at :data:`BOOK_DPI`, fonts that stay legible
+    at the text width. Call once at the top of a chapter."""
+    import matplotlib as mpl
+
+    mpl.rcParams.update({"figure.dpi": BOOK_DPI, "savefig.dpi": BOOK_DPI, "font.size": 10,
+                         "axes.titlesize": 10, "axes.labelsize": 10, "legend.fontsize": 9,
+                         "xtick.labelsize": 9, "ytick.labelsize": 9})
 
 
 def _new_axes(ax=None, figsize=(5.0, 4.0)):
