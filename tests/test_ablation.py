@@ -19,7 +19,7 @@ def test_the_last_variant_is_the_full_method():
 
 
 def test_each_step_of_the_ladder_adds_one_change():
-    without_restarts = ablation_config("sigma 0.5 + clip + bias removal (float32)", 20)
+    without_restarts = ablation_config("sigma 0.5 + clip + bias removal", 20)
     with_restarts = ablation_config("... + restarts on the capture check", 20)
     assert without_restarts.replace(restart_checks=with_restarts.restart_checks) == with_restarts
     with_retraining = ablation_config("... + retrain failed self-checks", 20)

@@ -12,5 +12,6 @@ module                 what
 ``run_folder``         the folder ``chaos-naf train`` writes and ``evaluate`` reads
 ``plotting``           the book's figure helpers
 ``cli``                the ``chaos-naf`` command line
+``sb3_runs``           chapter 11's SB3 learners, evaluations and probes, cached
 =====================  ================================================================
 """

@@ -14,16 +14,17 @@ __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations", "var
 #: The bias removal in the network's own float32 precision with fixed probe stages (as first published here).
 FLOAT32_PROBES = dict(probe_precision="float32", probe_tolerance=1e-6, probe_refinements=0, self_check_distance=None)
 
-#: Variant name → Config of that variant, given the number of behaviours.
+#: Variant name → Config of that variant, given the number of behaviours. Every variant but the
+#: last removes the bias in float32 (FLOAT32_PROBES); the last is the method as it stands.
 ABLATIONS = {
     "paper": lambda M: Config.for_method("paper", behaviours=M),
     "sigma 0.5": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5),
     "clip TD <= 0": lambda M: Config.for_method("paper", behaviours=M, td_target_clip=0.0),
     "sigma 0.5 + clip": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5, td_target_clip=0.0),
-    "bias removal (float32) on the paper's stage 1": lambda M: Config.for_method(
+    "bias removal on the paper's stage 1": lambda M: Config.for_method(
         "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, restart_checks=(), retrain_attempts=0,
         **FLOAT32_PROBES),
-    "sigma 0.5 + clip + bias removal (float32)": lambda M: Config.for_method(
+    "sigma 0.5 + clip + bias removal": lambda M: Config.for_method(
         "bias-removal", behaviours=M, restart_checks=(), retrain_attempts=0, **FLOAT32_PROBES),
     "... + restarts on the capture check": lambda M: Config.for_method("bias-removal", behaviours=M,
                                                                        retrain_attempts=0, **FLOAT32_PROBES),
