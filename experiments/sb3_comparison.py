@@ -35,7 +35,7 @@ def parser() -> argparse.ArgumentParser:
                                 epilog="\n".join(__doc__.splitlines()[2:]))
     p.add_argument("--learners", type=int, default=8, help="learners per row with the paper's settings (8)")
     p.add_argument("--transitions", type=int, default=15_000, help="transitions per learner, paper's settings (15000)")
-    p.add_argument("--default-learners", type=int, default=2, help="learners per row with SB3's defaults (2)")
+    p.add_argument("--default-learners", type=int, default=1, help="learners per row with SB3's defaults (1)")
     p.add_argument("--default-transitions", type=int, default=1_500, help="transitions per learner, defaults (1500)")
     p.add_argument("--checkpoints", type=int, default=6, help="actors kept per learner for learning curves (6)")
     p.add_argument("--starts", type=int, default=64, help="random starts on the attractor per learner (64)")

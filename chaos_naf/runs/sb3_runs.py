@@ -141,7 +141,8 @@ def _cached_many(requests: Sequence[_Request], workers: int) -> list[tuple[dict,
     if len(missing) > 1 and workers > 1:
         _PENDING = [requests[i].compute for i in missing]
         try:   # fork, as runs.parallel: the workers need not import and set up everything again
-            with ProcessPoolExecutor(min(workers, len(missing)), mp_context=multiprocessing.get_context("fork")) as pool:
+            context = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(min(workers, len(missing)), mp_context=context) as pool:
                 computed = list(pool.map(_run_pending, range(len(missing))))
         finally:
             _PENDING = []
@@ -239,10 +240,11 @@ def train_rows(rows: Sequence[Row], config, task, cache_dir, workers: int = 1) -
         layers = sum(1 for k in arrays[0] if k[0] == "p" and k[1:].isdigit())
         final = SB3Actors([np.stack([a[f"p{i}"] for a in arrays]) for i in range(layers)], mu_scale, m)
         kept = SB3Actors([np.concatenate([a[f"c{i}"] for a in arrays]) for i in range(layers)], mu_scale, m)
-        runs[row] = SB3Run(row, final, kept, arrays[0]["checkpoint_steps"],
-                           np.array([float(a["wall_s"]) for a in arrays]), np.array([float(a["cpu_s"]) for a in arrays]),
-                           np.array([int(a["episodes"]) for a in arrays]),
-                           np.array([float(a["predict_error"]) for a in arrays]), np.array([hit for _, hit in learners]))
+        def column(name, kind=float):
+            return np.array([kind(a[name]) for a in arrays])
+
+        runs[row] = SB3Run(row, final, kept, arrays[0]["checkpoint_steps"], column("wall_s"), column("cpu_s"),
+                           column("episodes", int), column("predict_error"), np.array([hit for _, hit in learners]))
     return runs
 
 
