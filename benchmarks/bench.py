@@ -73,14 +73,17 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
     K = 2000 if quick else 10800
     config = chaos_naf.Config(steps_per_behaviour=K, observe_initial=2000 if quick else 20000)
     task = chaos_naf.make_task(config)
-    for E in (1, 100):
-        learners = Learners(config, task, [LearnerStreams(seed) for seed in range(E)])
+    def one_behaviour(behaviour_config, E: int) -> dict:
+        learners = Learners(behaviour_config, task, [LearnerStreams(seed) for seed in range(E)])
         started = time.perf_counter()
         learners.behaviour()
         training = time.perf_counter() - started
         started = time.perf_counter()
-        learners.greedy_metrics(config.eval_starts, [s.eval for s in learners.streams])
-        figures[f"behaviour_E{E}"] = {"training_s": training, "evaluation_s": time.perf_counter() - started}
+        learners.greedy_metrics(behaviour_config.eval_starts, [s.eval for s in learners.streams])
+        return {"training_s": training, "evaluation_s": time.perf_counter() - started}
+
+    for E in (1, 100):
+        figures[f"behaviour_E{E}"] = one_behaviour(config, E)
     if protocol:
         protocol_config = chaos_naf.Config(behaviours=protocol, observe_initial=config.observe_initial,
                                            steps_per_behaviour=K)
@@ -97,16 +100,8 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
         if not torch.cuda.is_available():
             figures["device"] = f"{device}: torch sees no GPU here"
         else:
-            gpu_config = config.replace(device=device)
             for E in (100, 1000):
-                learners = Learners(gpu_config, task, [LearnerStreams(seed) for seed in range(E)])
-                started = time.perf_counter()
-                learners.behaviour()
-                training = time.perf_counter() - started
-                started = time.perf_counter()
-                learners.greedy_metrics(gpu_config.eval_starts, [s.eval for s in learners.streams])
-                figures[f"{device}_behaviour_E{E}"] = {"training_s": training,
-                                                       "evaluation_s": time.perf_counter() - started}
+                figures[f"{device}_behaviour_E{E}"] = one_behaviour(config.replace(device=device), E)
     return figures
 
 
