@@ -72,6 +72,7 @@ sphinx:
     - sphinx-mathjax-offline   # MathJax 3 served from _static/mathjax, no CDN
     - sphinx_exercise
     - sphinx_togglebutton
+    - sphinx_proof             # Algorithm 1 as a numbered, referable prf:algorithm
   config:
     nb_execution_raise_on_error: true   # same as execute.raise_on_error, set at the Sphinx level too
     nb_render_markdown_format: myst     # Markdown outputs of cells (the report's tables) are rendered as MyST

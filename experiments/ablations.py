@@ -25,7 +25,9 @@ def one_variant(name: str, learners: int, behaviours: int, cache: str) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    return ablation_row(variant_result(ablation_config(name, behaviours), range(learners), cache, progress=False))
+    # one process per variant: the variants themselves run in parallel
+    return ablation_row(variant_result(ablation_config(name, behaviours), range(learners), cache, progress=False,
+                                       workers=1))
 
 
 def run_variants(names, learners: int, behaviours: int, cache: str, workers: int, ray_address: str | None) -> dict:

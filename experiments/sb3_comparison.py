@@ -22,8 +22,8 @@ import time
 
 from chaos_naf import Config, make_task
 from chaos_naf.paper.controller import Controller
-from chaos_naf.runs.sb3_runs import (Row, comparison_table, evaluate_controllers, evaluation_starts, outcome_row,
-                                     probe_fixed_points, train_rows, with_bias)
+from chaos_naf.runs.evaluations import evaluate_controllers, evaluation_starts, probe_fixed_points, with_bias
+from chaos_naf.runs.sb3_runs import Row, comparison_table, outcome_row, train_rows
 
 LABELS = {("TD3", "paper"): "TD3, paper's settings", ("SAC", "paper"): "SAC, paper's settings",
           ("TD3", "default"): "TD3, SB3's defaults", ("SAC", "default"): "SAC, SB3's defaults"}

@@ -98,7 +98,8 @@ def test_prepared_starts_are_the_environments_own(tiny_config, tiny_task):
 
 
 def test_evaluations_are_cached_by_what_determines_them(model_and_actors, tiny_task, tiny_config, tmp_path):
-    from chaos_naf.runs.sb3_runs import evaluate_controllers, evaluation_starts, outcome_row, with_bias
+    from chaos_naf.runs.evaluations import evaluate_controllers, evaluation_starts, with_bias
+    from chaos_naf.runs.sb3_runs import outcome_row
 
     _, actors, _ = model_and_actors
     starts = evaluation_starts(tiny_task, tiny_config, 4, 0)
@@ -107,7 +108,7 @@ def test_evaluations_are_cached_by_what_determines_them(model_and_actors, tiny_t
     first = evaluate_controllers(tiny_task.system, groups, starts, 30, tmp_path, target=[1.0, 0.0])
     again = evaluate_controllers(tiny_task.system, groups, starts, 30, tmp_path, target=[1.0, 0.0])
     assert not any(hit for _, hit in first.values()) and all(hit for _, hit in again.values())
-    assert len(list(tmp_path.glob("sb3-evaluation-*.npz"))) == 2          # the bias is part of the key
+    assert len(list(tmp_path.glob("evaluation-*.npz"))) == 2          # the bias is part of the key
     for name in groups:
         assert np.array_equal(first[name][0]["final_state"], again[name][0]["final_state"])
         assert first[name][0]["final_state"].shape == (2, 4, 2)

@@ -38,7 +38,9 @@ class Config(AlgorithmConfig):
     restarted learner needs behaviours left. The check needs no truth, only the estimated D. Empty
     restarts nothing; ``bias-removal`` checks after behaviours 6 and 12: a learner stuck with
     V ~ -q everywhere (leaving D looks as good as staying) rarely recovers, and a fresh learner
-    captures within 6-8 behaviours in about 5 of 6 cases (chapter 5)."""
+    captures within 6-8 behaviours in about 5 of 6 cases (measured when the method was designed;
+    the book reports how many learners of its run were restarted, in the chapter on the learned
+    controller)."""
     probe_offsets: tuple = (-0.05, 0.05, -0.1, 0.1)
     """``bias-removal`` only: constant input offsets of the closed-loop fixed-point probe."""
     probe_spacings: tuple = (0.01, 0.001)
@@ -110,7 +112,8 @@ class Config(AlgorithmConfig):
     def for_method(cls, method: str = "paper", **overrides) -> "Config":
         """The configuration of a method of :data:`METHODS`: its settings, then ``overrides``.
         ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets clipped to <= 0 for
-        20 behaviours, settings that capture reliably (chapter 5)."""
+        20 behaviours, settings that capture reliably (the chapter on the learned controller, and its
+        ablation)."""
         if not isinstance(method, str) or method not in METHODS:
             raise ConfigError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
         return cls(**{**METHODS[method].settings, **overrides, "method": method})

@@ -4,6 +4,8 @@
 module                 what
 =====================  ================================================================
 ``cache``              the result cache of training runs and re-learning stages
+``memo``               the cache of other computations (evaluations, probes, SB3 learners)
+``evaluations``        cached closed-loop evaluations and fixed-point probes of controllers
 ``parallel``           the learners of a run split over processes (bitwise one process's result)
 ``progress_log``       one CSV row per learner and behaviour while a run trains
 ``book``               the book's two 100-learner runs, defined once
@@ -12,6 +14,6 @@ module                 what
 ``run_folder``         the folder ``chaos-naf train`` writes and ``evaluate`` reads
 ``plotting``           the book's figure helpers
 ``cli``                the ``chaos-naf`` command line
-``sb3_runs``           chapter 11's SB3 learners, evaluations and probes, cached
+``sb3_runs``           chapter 11's SB3 learners, cached, and its comparison table
 =====================  ================================================================
 """

@@ -62,8 +62,10 @@ def ablation_row(result) -> dict:
     return row
 
 
-def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", progress: bool = True):
-    """The TrainingResult of one variant, through the cache.
+def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", progress: bool = True,
+                   workers: int | None = None):
+    """The TrainingResult of one variant, through the cache, trained on ``workers`` processes
+    (default: every core; bitwise the one-process result, :func:`~chaos_naf.runs.cache.cached_train`).
 
     ``bias-removal`` without retraining only post-processes its first stage, which is the paper's
     method with the same settings: that stage is trained (or read from the cache) under the
@@ -72,15 +74,18 @@ def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", pro
     a copy. The result equals ``train(config, seeds)``.
     """
     if config.method != "bias-removal" or config.retrain_attempts > 0 or config.restart_checks:
-        return cached_train(config, seeds, cache_dir, progress)
-    stage = cached_train(config.replace(method="paper", restart_checks=()), seeds, cache_dir, progress)
+        return cached_train(config, seeds, cache_dir, progress, workers=workers)
+    stage = cached_train(config.replace(method="paper", restart_checks=()), seeds, cache_dir, progress,
+                         workers=workers)
     result = BiasRemovalResult.from_stage(stage, config=config)
     retrain_failures(result, train_again=None, progress=progress)   # no attempts: never called
     return result
 
 
 def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, cache_dir="_cache",
-                  progress: bool = True) -> dict:
-    """Every variant on the same seeds (:func:`variant_result`), as name → row."""
-    return {name: ablation_row(variant_result(ablation_config(name, behaviours), seeds, cache_dir, progress))
+                  progress: bool = True, workers: int | None = None) -> dict:
+    """Every variant on the same seeds (:func:`variant_result`, each trained on ``workers``
+    processes), as name → row."""
+    return {name: ablation_row(variant_result(ablation_config(name, behaviours), seeds, cache_dir, progress,
+                                              workers))
             for name in names}

@@ -34,9 +34,28 @@ def improved_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
     return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress, workers=None)
 
 
+#: How the cache log's kinds read in a chapter's summary (singular, plural).
+_KINDS = {"train": ("training run", "training runs"), "relearn": ("re-learning stage", "re-learning stages"),
+          "evaluation": ("closed-loop evaluation", "closed-loop evaluations"),
+          "probe": ("fixed-point probe", "fixed-point probes"), "sb3-learner": ("SB3 learner", "SB3 learners")}
+
+
+def _counted(kinds: list[str]) -> str:
+    counts: dict[str, int] = {}
+    for kind in kinds:
+        kind = "sb3-learner" if kind.startswith("sb3-learner") else kind
+        counts[kind] = counts.get(kind, 0) + 1
+    words = []
+    for kind, n in counts.items():
+        one, many = _KINDS.get(kind, (kind, kind))
+        words.append(f"{n} {one if n == 1 else many}")
+    return ", ".join(words)
+
+
 class ChapterClock:
     """Started at a chapter's first cell; :meth:`summary` is the chapter's one line on how long its
-    computation took and how much of it came from the result cache."""
+    computation took and how much of it came from the result caches (training runs, re-learning
+    stages and the computations of :mod:`chaos_naf.runs.memo`: every entry of ``CACHE_LOG``)."""
 
     def __init__(self):
         self.started = time.perf_counter()
@@ -45,14 +64,14 @@ class ChapterClock:
     def summary(self) -> str:
         seconds = time.perf_counter() - self.started
         calls = CACHE_LOG[self._first:]
-        read = sum(1 for _, hit in calls if hit)
+        read = [kind for kind, hit in calls if hit]
+        computed = [kind for kind, hit in calls if not hit]
         if not calls:
-            where = "nothing in it is cached"
-        elif read == len(calls):
-            where = f"its {len(calls)} training run(s) were read from the result cache"
-        elif read == 0:
-            where = f"its {len(calls)} training run(s) were computed (nothing was in the result cache)"
+            where = "nothing in it is cached, all of it was computed"
+        elif not computed:
+            where = f"its cached results ({_counted(read)}) were all read from the cache"
+        elif not read:
+            where = f"its cached results ({_counted(computed)}) were all computed, none was in the cache yet"
         else:
-            where = f"{read} of its {len(calls)} training runs were read from the result cache, the others computed"
+            where = f"{_counted(read)} were read from the cache and {_counted(computed)} computed"
         return f"This chapter's computation took {seconds:.0f} s on the machine that built this page; {where}."
-

@@ -1,0 +1,128 @@
+"""Cached closed-loop evaluations and fixed-point probes of trained controllers, for any method
+(NAF learners of the book's runs, SB3 actors): computed once by a build, read by every later
+execution (:mod:`chaos_naf.runs.memo`).
+
+* :func:`evaluate_controllers` — per-learner outcomes of groups of stateless controllers from the
+  same starts (the package's ``closed_loop`` on a :class:`~chaos_naf.ours.bank.ControllerBank`,
+  summarised by ``closed_loop_metrics``), one ``.npz`` per group;
+* :func:`probe_fixed_points` — the bias-removal method's closed-loop fixed-point probe
+  (:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point`) of any policy ensemble with ``act``;
+* :func:`evaluation_starts`, :func:`with_bias` — the same starts for every learner; the same
+  controllers with a bias removed.
+
+An evaluation's key hashes the controllers themselves (weights, bias, precision, region), the
+plant, the starts, the steps, the target and the settle settings; a probe's key the weights, the
+plant, the region and the probe settings; both this module's source besides what
+:mod:`~chaos_naf.runs.memo` always covers.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import numpy as np
+
+from ..ours.bank import ControllerBank
+from ..ours.bias_removal import FixedPointProbe, closed_loop_fixed_point
+from ..paper.controller import Controller
+from ..paper.evaluation import closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
+from .memo import array_digest, compute_all, computation, system_description
+
+__all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "evaluation_starts",
+           "with_bias", "controllers_digest"]
+
+#: Evaluations hold a start whose state moved less than SETTLE_TOL over SETTLE_WINDOW steps
+#: (:func:`~chaos_naf.paper.evaluation.closed_loop`): x_K of K = 10800 steps misplaced by at most
+#: 5.4e-11, below "exact" (1e-9).
+SETTLE_WINDOW, SETTLE_TOL = 200, 1e-12
+
+#: What computes an evaluation or a probe beyond the method wings (runs.memo only stores results).
+_SOURCES = ("runs/evaluations.py",)
+
+
+def controllers_digest(controllers: Sequence[Controller]) -> str:
+    """sha256 of a group of controllers: every weight, bias, precision, region and ``mu_scale``."""
+    arrays = []
+    for c in controllers:
+        arrays += list(c.params) + [np.asarray(c.bias, dtype=float), np.frombuffer(c.precision.encode(), np.uint8),
+                                    np.asarray(c.region.low), np.asarray(c.region.high), np.asarray([c.mu_scale])]
+    return array_digest(arrays)
+
+
+def _evaluate(system, controllers, starts, steps, target) -> dict:
+    truth = true_fixed_points_or_none(system)
+    E, B = len(controllers), len(starts)
+    loop = closed_loop(system, ControllerBank(controllers), np.tile(starts, (E, 1)), int(steps), target=target,
+                       settle_window=SETTLE_WINDOW, settle_tol=SETTLE_TOL)
+    out = closed_loop_metrics(loop, controllers[0].region, truth, E)
+    out.update(final_state=loop.final_state.reshape(E, B, -1), final_abs_u=loop.final_abs_u.reshape(E, B),
+               final_error=loop.final_error.reshape(E, B))
+    return out
+
+
+def evaluate_controllers(system, groups: dict, starts, steps: int, cache_dir, *, target,
+                         workers: int = 1) -> dict:
+    """Per-learner outcomes of every group of stateless controllers in ``groups`` (name → E
+    controllers, e.g. :meth:`SB3Actors.controllers` or :meth:`Controller.from_training`), each
+    controller from the same ``starts`` (B, n) for ``steps`` steps: ``closed_loop_metrics``
+    (arrays (E,): ``capture_fraction``, ``final_distance_to_true_fixed_point``, ``steady_abs_u``,
+    ``final_distance_to_estimate``) of the package's ``closed_loop`` on a
+    :class:`~chaos_naf.ours.bank.ControllerBank`, plus ``final_state`` (E, B, n), ``final_abs_u``
+    (E, B) and ``final_error`` (E, B), the distance to ``target``. Each group is cached; the
+    missing ones are computed in ``workers`` processes. Returns name → ``(arrays, from_cache)``."""
+    starts = np.asarray(starts, dtype=float)
+    target = np.asarray(target, dtype=float)
+    computations = []
+    for controllers in groups.values():
+        key = {"controllers": controllers_digest(controllers), "system": system_description(system),
+               "starts": array_digest([starts]), "steps": int(steps), "target": target.tolist(),
+               "settle": [SETTLE_WINDOW, SETTLE_TOL]}
+        compute = functools.partial(_evaluate, system, list(controllers), starts, steps, target)
+        computations.append(computation("evaluation", key, compute, cache_dir, cost=len(controllers) * len(starts),
+                                        required=("capture_fraction", "final_distance_to_true_fixed_point",
+                                                  "steady_abs_u", "final_state", "final_abs_u", "final_error"),
+                                        sources=_SOURCES))
+    return dict(zip(groups, compute_all(computations, workers)))
+
+
+def _probe(task, network, probe_config) -> dict:
+    return closed_loop_fixed_point(task, network, probe_config)._asdict()
+
+
+PROBE_SETTINGS = ("probe_offsets", "probe_spacings", "probe_steps", "probe_precision", "probe_tolerance",
+                  "probe_refinements")
+
+
+def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: int = 1) -> dict:
+    """:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` of every network of
+    ``networks`` (name → an :class:`~chaos_naf.ours.sb3.SB3Actors` or a NAF's
+    :class:`~chaos_naf.paper.network.NAFEnsemble`; the key hashes its weights ``params`` and
+    ``mu_scale``) with the probe settings of ``probe_config`` (the ``bias-removal`` method's:
+    float64, tolerance 1e-13, three refinements), each cached, the missing ones computed in
+    ``workers`` processes. Returns name → ``(FixedPointProbe, from_cache)``."""
+    settings = {name: getattr(probe_config, name) for name in PROBE_SETTINGS}
+    computations = []
+    for network in networks.values():
+        weights = [p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p) for p in network.params]
+        key = {"network": array_digest(weights + [np.asarray([network.mu_scale])]),
+               "system": system_description(task.system), "region": [list(task.region.low), list(task.region.high)],
+               "probe": settings}
+        computations.append(computation("probe", key, functools.partial(_probe, task, network, probe_config),
+                                        cache_dir, cost=network.n_learners, required=FixedPointProbe._fields,
+                                        sources=_SOURCES))
+    return {name: (FixedPointProbe(**{f: arrays[f] for f in FixedPointProbe._fields}), hit)
+            for name, (arrays, hit) in zip(networks, compute_all(computations, workers))}
+
+
+def evaluation_starts(task, config, count: int, seed: int) -> np.ndarray:
+    """``count`` starts on the attractor (B, n) drawn as the trainer's evaluation draws them
+    (:func:`~chaos_naf.paper.evaluation.random_starts`: uniform in the start box, ``start_burn_in``
+    uncontrolled steps), from one generator of ``seed``: the same starts for every learner."""
+    return random_starts(task.system, [np.random.default_rng(seed)], int(count), config.init_low, config.init_high,
+                         config.start_burn_in)[0]
+
+
+def with_bias(controllers: Sequence[Controller], bias, precision: str) -> list[Controller]:
+    """The same controllers with ``bias`` (E, m) subtracted, evaluated in ``precision``."""
+    return [Controller(c.params, c.mu_scale, c.region, bias=b, precision=precision)
+            for c, b in zip(controllers, np.asarray(bias, dtype=float))]
