@@ -43,7 +43,6 @@ _KINDS = {"train": ("training run", "training runs"), "relearn": ("re-learning s
 def _counted(kinds: list[str]) -> str:
     counts: dict[str, int] = {}
     for kind in kinds:
-        kind = "sb3-learner" if kind.startswith("sb3-learner") else kind
         counts[kind] = counts.get(kind, 0) + 1
     words = []
     for kind, n in counts.items():

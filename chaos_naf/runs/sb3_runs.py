@@ -68,7 +68,7 @@ def learner_computation(row: Row, seed: int, config, task, cache_dir):
            "transitions": int(row.transitions), "checkpoints": int(row.checkpoints)}
     compute = functools.partial(_train, row.algorithm, row.settings, config, task, int(seed), int(row.transitions),
                                 int(row.checkpoints))
-    return computation(f"sb3-learner-{row.algorithm}-{row.settings}", key, compute, cache_dir,
+    return computation("sb3-learner", key, compute, cache_dir,
                        cost=row.transitions * (20 if row.settings == "default" else 1),
                        required=("p0", "c0", "checkpoint_steps", "wall_s", "cpu_s", "episodes", "predict_error"))
 
