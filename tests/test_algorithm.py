@@ -423,7 +423,8 @@ def test_greedy_metrics_refuse_a_diverging_loop(tiny_config):
     task = make_task(tiny_config, system=henon, region=BoxRegion.around(henon.true_fixed_points()[0], 0.2))
     config = tiny_config.replace(start_burn_in=0)   # uniform starts in [-3, 3]^2: most escape to infinity
     with pytest.raises(FloatingPointError, match="non-finite"):
-        greedy_metrics(config, task, lambda s: np.zeros((*s.shape[:-1], 1)), [np.random.default_rng(0)], 4)
+        greedy_metrics(config, task, lambda s, learners=None: np.zeros((*s.shape[:-1], 1)),
+                       [np.random.default_rng(0)], 4)
 
 
 def test_value_extremes_by_hand(tiny_config, tiny_task):

@@ -128,9 +128,10 @@ class LinearFeedbackNetwork:
         self.k, self.c = k, np.asarray(c, dtype=float)
         self.n_learners = len(self.c)
 
-    def act(self, s, *precision):
+    def act(self, s, precision="float32", learners=None):
         s = np.asarray(s, dtype=float)
-        c = self.c[:, None] if s.ndim == 2 else self.c[:, None, None]
+        own = self.c if learners is None else self.c[learners]
+        c = own[:, None] if s.ndim == 2 else own[:, None, None]
         return -self.k * s + c
 
 

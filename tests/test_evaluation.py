@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from chaos_naf.ours.maps import Henon
 from chaos_naf.paper.evaluation import (PAPER_START, ClosedLoop, ControlLaw, GreedyPolicy, SelectableControlLaw,
@@ -18,7 +19,7 @@ D = BoxRegion.around([0.994, 0.001], 1)
 R = QuadraticReward(0.08 * np.eye(2), 0.18, 20.0)
 
 
-def zero_policy(s):
+def zero_policy(s, learners=None):
     return np.zeros((*s.shape[:-1], 1))
 
 
@@ -73,9 +74,9 @@ def test_zero_policy_greedy_loop_is_the_uncontrolled_map(gm):
 
 
 def test_no_input_outside_d(gm):
-    """Algorithm 1 line 27 / Sec. II: the input is 0 wherever x_k lies outside D."""
+    """Algorithm 1 line 26 / Sec. II: the input is 0 wherever x_k lies outside D."""
     x0 = np.array([[[0.2, 1.8], [1.0, 0.0]]])  # Fig. 7's start (outside D) and the fixed point
-    constant = lambda s: np.full((*s.shape[:-1], 1), 0.3)  # noqa: E731
+    constant = lambda s, learners=None: np.full((*s.shape[:-1], 1), 0.3)  # noqa: E731
     result = greedy_loop(gm, constant, x0, 50, record=True)
     inside = D.contains(result.trajectory[:-1])
     assert inside.any() and (~inside).any()
@@ -90,7 +91,7 @@ def test_no_input_outside_d(gm):
 def test_policy_sees_transformed_states(gm):
     seen = []
 
-    def policy(s):
+    def policy(s, learners=None):
         seen.append(s.copy())
         return np.zeros((*s.shape[:-1], 1))
 
@@ -100,14 +101,26 @@ def test_policy_sees_transformed_states(gm):
 
 def test_greedy_policy_gives_each_learner_its_block():
     """E learners on E blocks of B states: learner i's act sees block i (and zeros outside D)."""
-    def act(s):  # learner i answers i + s^x
-        return np.arange(s.shape[0], dtype=float)[:, None, None] + s[..., :1]
+    asked = []
+
+    def act(s, learners=None):  # learner i answers i + s^x
+        rows = np.arange(s.shape[0]) if learners is None else learners
+        asked.append(None if learners is None else list(learners))
+        return rows.astype(float)[:, None, None] + s[..., :1]
 
     policy = GreedyPolicy(act, D, 3, 1)
     x = np.array([[1.0, 0.0], [5.0, 5.0], [0.994, 0.001], [1.1, 0.2], [9.0, 0.0], [0.5, 0.5]])
     u = policy(x)
-    assert u.shape == (6, 1)
+    assert u.shape == (6, 1) and asked == [None]   # every learner has a state in D: all at once
     np.testing.assert_allclose(u[:, 0], [0.006, 0.0, 1.0, 1.0 + 0.106, 0.0, 2.0 - 0.494], atol=1e-15)
+    # learner 1's block wholly outside D: the policy is asked for learners 0 and 2 only
+    x[2:4] = [[7.0, 0.0], [-3.0, 1.0]]
+    u = policy(x)
+    assert asked[-1] == [0, 2]
+    np.testing.assert_allclose(u[:, 0], [0.006, 0.0, 0.0, 0.0, 0.0, 2.0 - 0.494], atol=1e-15)
+    # no state in D at all: the policy is not asked
+    u = policy(np.full((6, 2), 9.0))
+    assert len(asked) == 2 and not u.any()
     assert isinstance(policy, ControlLaw) and not policy.stateful
     assert (policy.state_dim, policy.input_dim, policy.n_learners) == (2, 1, 3)
     with pytest.raises(ValueError, match="n_learners"):
@@ -129,10 +142,20 @@ def test_non_finite_start_rejected(gm):
 @pytest.mark.parametrize("B", [5, 40])  # act's numpy path (B < 32) and its torch path (B >= 32)
 def test_greedy_policy_through_closed_loop_is_the_plain_loop_bitwise(gm, B):
     """The engine against Algorithm 1's evaluation written out: every step, the network's act on all
-    states (E, B, n) transformed by phi, u = 0 outside D, one system.step for all E·B states."""
-    E, steps = 3, 250
-    network = NAFEnsemble([np.random.default_rng(s) for s in (20, 21, 22)], 2, 1, hidden=(16, 16))
-    x0 = random_starts(gm, [np.random.default_rng(s) for s in (30, 31, 32)], B, (-3, -3), (3, 3), 50)
+    states (E, B, n) transformed by phi, u = 0 outside D, one system.step for all E·B states.
+
+    The engine applies the network only to learners with a state in D; the four learners cover
+    each case: held in D from every start (learner 0: at (1, 0), a policy of 0 there), from
+    some starts (learner 1), and orbits on the attractor that visit D now and then (2 and 3)."""
+    E, steps = 4, 250
+    network = NAFEnsemble([np.random.default_rng(s) for s in (20, 21, 22, 23)], 2, 1, hidden=(16, 16))
+    with torch.no_grad():   # learners 0 and 1 answer u = 0, so the fixed point (1, 0) holds them
+        network.params[-2][:2] = 0.0
+        network.params[-1][:2] = 0.0
+    network.weights_changed()
+    x0 = random_starts(gm, [np.random.default_rng(s) for s in (30, 31, 32, 33)], B, (-3, -3), (3, 3), 50)
+    x0[0] = [1.0, 0.0]
+    x0[1, : B // 2] = [1.0, 0.0]
 
     x = x0.copy()
     reward_total, transitions = np.zeros(E), np.zeros(E, dtype=np.int64)
@@ -149,6 +172,8 @@ def test_greedy_policy_through_closed_loop_is_the_plain_loop_bitwise(gm, B):
         transitions += inside.sum(axis=1)
         x = x_next
     assert np.all(transitions > 0) and acted  # the loop did act inside D
+    assert transitions[0] == B * steps and (B // 2) * steps <= transitions[1] < B * steps   # held, partly
+    assert transitions[2:].max() < B * steps / 4                                        # mostly outside
 
     loop = closed_loop(gm, GreedyPolicy(network.act, D, E, 1), x0.reshape(E * B, 2), steps, region=D, reward=R)
     np.testing.assert_array_equal(loop.final_state, x.reshape(E * B, 2))

@@ -113,9 +113,10 @@ class BiasRemovalResult(TrainingResult):
 def biased_act(network, bias: np.ndarray, precision: str = "float32"):
     """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n),
     the network evaluated in ``precision``."""
-    def act(s):
-        mu = network.act(s, precision)
-        return mu - (bias if mu.ndim == 2 else bias[:, None, :])
+    def act(s, learners=None):
+        mu = network.act(s, precision, learners=learners)
+        own = bias if learners is None else bias[learners]
+        return mu - (own if mu.ndim == 2 else own[:, None, :])
     return act
 
 
@@ -137,7 +138,10 @@ def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, st
     system, region, _, _ = task
     E, J, _ = shift.shape
     n, m = system.state_dim, system.input_dim
-    policy = GreedyPolicy(lambda s: network.act(s, precision) - shift, region, E, m)
+    def shifted(s, learners=None):
+        return network.act(s, precision, learners=learners) - (shift if learners is None else shift[learners])
+
+    policy = GreedyPolicy(shifted, region, E, m)
     x = np.broadcast_to(start[:, None, :], (E, J, n)).reshape(E * J, n)
     if steps > 1:
         x = closed_loop(system, policy, x, steps - 1).final_state

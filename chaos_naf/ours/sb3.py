@@ -201,14 +201,20 @@ class SB3Actors:
     def __len__(self) -> int:
         return self.n_learners
 
-    def act(self, s, precision: str = "float32") -> np.ndarray:
-        """``mu(s)`` of every learner: ``s`` (E, n) → (E, m) or (E, B, n) → (E, B, m)."""
+    def act(self, s, precision: str = "float32", learners=None) -> np.ndarray:
+        """``mu(s)`` of every learner: ``s`` (E, n) → (E, m) or (E, B, n) → (E, B, m); with
+        ``learners`` (sorted indices), of those learners only, ``s`` holding their states (an
+        :class:`~chaos_naf.paper.evaluation.EnsembleAct`)."""
         if precision not in self._layers:
             raise ValueError(f"precision must be 'float32' or 'float64'; got {precision!r}")
         s = np.asarray(s)
         single = s.ndim == 2
         h = (s[:, None, :] if single else s).astype(np.float32 if precision == "float32" else np.float64)
-        mu = numpy_policy(self._layers[precision], h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
+        layers = self._layers[precision]
+        if learners is not None:
+            rows = np.asarray(learners, dtype=np.int64)
+            layers = [(W[rows], b[rows]) for W, b in layers]
+        mu = numpy_policy(layers, h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
         return mu[:, 0] if single else mu
 
     def learner(self, i: int) -> list[np.ndarray]:

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from .buffer import Batch, ReplayBuffers
 from .config import AlgorithmConfig
-from .evaluation import (GreedyPolicy, closed_loop, closed_loop_metrics, grid_over_region, random_starts,
+from .evaluation import (GreedyPolicy, closed_loop, greedy_inputs, closed_loop_metrics, grid_over_region, random_starts,
                          true_fixed_points_or_none)
 from .network import NAFEnsemble
 from .noise import ou_paths
@@ -192,22 +192,23 @@ class Learners:
                           config.start_burn_in)[:, 0]                    # line 6
         delta = ou_paths([s.noise for s in self.streams], K, system.input_dim,
                          config.ou_theta, config.ou_sigma)                # line 7
-        E = len(self.streams)
+        E, m = len(self.streams), system.input_dim
         reward_sum, stored, losses = np.zeros(E), np.zeros(E, dtype=np.int64), []
         s, inside = region.phi(x)                                        # lines 17–18
         for k in range(K):                                               # line 8
             if k % kp == 0:                                              # line 9
                 for _ in range(config.updates_per_round):                # line 10
                     losses.append(self.update())
-            u = self.network.act(s) + delta[k]                           # line 19
-            u[~inside] = 0.0                                             # line 27: no input outside D
+            # line 19, u = mu(s) + delta; line 26: no input outside D (mu only where it is used)
+            u = greedy_inputs(self.network.act, s[:, None], inside[:, None], m)[:, 0] + delta[k]
+            u[~inside] = 0.0
             x_next = system.step(x, u)                                   # lines 20–21
             s_next, inside_next = region.phi(x_next)                     # line 22
             r = reward(s, u, s_next, inside_next)                        # line 23
             self.buffers.add(inside, s, u, r, s_next, ~inside_next)      # line 24
             reward_sum[inside] += r[inside]
             stored += inside
-            x, s, inside = x_next, s_next, inside_next                   # line 29
+            x, s, inside = x_next, s_next, inside_next                   # line 28
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("a behaviour produced a non-finite state; the map diverged")
         losses = np.stack(losses)

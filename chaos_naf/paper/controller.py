@@ -1,4 +1,4 @@
-"""A trained greedy controller as a file (Eq. 5 and Algorithm 1, line 27, without exploration).
+"""A trained greedy controller as a file (Eq. 5 and Algorithm 1, line 26, without exploration).
 
 A :class:`Controller` holds the weights of ONE learner of a :class:`~chaos_naf.network.NAFEnsemble`
 and the region D it was trained on. Applied to a state ``x`` of the map it returns
@@ -130,7 +130,7 @@ class Controller:
         return mu - self.bias
 
     def inputs(self, x) -> np.ndarray:
-        """Eq. (5) and Algorithm 1 line 27 for states ``x`` of shape (N, n): inputs of shape (N, m)."""
+        """Eq. (5) and Algorithm 1 line 26 for states ``x`` of shape (N, n): inputs of shape (N, m)."""
         x = np.asarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != self.state_dim:
             raise ValueError(f"states must have shape (N, {self.state_dim}); got {x.shape}")

@@ -23,7 +23,7 @@ from .reward import QuadraticReward
 from .systems import ControlledMap, GumowskiMira
 from .validation import check_integer, check_positive, check_states, check_vector
 
-__all__ = ["ControlLaw", "SelectableControlLaw", "GreedyPolicy", "ClosedLoop", "closed_loop", "inputs_of",
+__all__ = ["ControlLaw", "SelectableControlLaw", "EnsembleAct", "GreedyPolicy", "greedy_inputs", "ClosedLoop", "closed_loop", "inputs_of",
            "as_input_columns", "closed_loop_metrics", "simulate", "random_starts", "grid_over_region", "true_fixed_points_or_none",
            "PAPER_START"]
 
@@ -61,17 +61,50 @@ class SelectableControlLaw(ControlLaw, Protocol):
     def select(self, rows: np.ndarray, n_rows: int) -> Callable[[np.ndarray], np.ndarray]: ...
 
 
+class EnsembleAct(Protocol):
+    """The policy of E learners on blocks of transformed states, written down for
+    :class:`GreedyPolicy`: ``act(s)`` maps (E, B, n) to inputs (E, B, m); ``act(s, learners=rows)``
+    answers for the learners ``rows`` only (sorted indices, ``s`` then (E', B, n)), with the same
+    numbers for each of them as ``act`` of all E gives: a learner's inputs depend on its own
+    weights and states alone (:meth:`~chaos_naf.paper.network.NAFEnsemble.act` is one)."""
+
+    def __call__(self, s: np.ndarray, learners: np.ndarray | None = None) -> np.ndarray: ...
+
+
+def greedy_inputs(act: EnsembleAct, s: np.ndarray, inside: np.ndarray, input_dim: int) -> np.ndarray:
+    """``u = act(s)`` where ``inside`` and 0 elsewhere, for blocks ``s`` (E, B, n), ``inside`` (E, B):
+    Algorithm 1's greedy input (line 26) and the mean of its exploratory one (line 19).
+
+    The policy is applied only to the learners with a state in D, and not at all when none has
+    one: outside D the input is 0 by definition, and each learner's inputs are the same numbers
+    whichever learners are evaluated with it, so the result is bitwise that of ``act(s)`` on every
+    state. (Early in training a learner's states are almost never in D: 0.7 % of the uncontrolled
+    attractor lies in it.)"""
+    E, B = inside.shape
+    active = inside.any(axis=1)
+    count = int(np.count_nonzero(active))
+    if count == E:
+        u = act(s)
+    else:
+        u = np.zeros((E, B, input_dim))
+        if count:
+            rows = np.flatnonzero(active)
+            u[rows] = act(s[rows], learners=rows)
+    u[~inside] = 0.0
+    return u
+
+
 class GreedyPolicy:
     """The greedy policy of E learners as one :class:`ControlLaw` on E blocks of states:
-    ``u = act(phi(x))`` where ``x`` is in D and ``u = 0`` outside (Algorithm 1 line 27).
+    ``u = act(phi(x))`` where ``x`` is in D and ``u = 0`` outside (Algorithm 1 line 26), computed by
+    :func:`greedy_inputs` (the network only for learners with a state in D).
 
-    ``act`` maps transformed states (E, B, n) to inputs (E, B, m): a network's
+    ``act`` is an :class:`EnsembleAct`: a network's
     :meth:`~chaos_naf.paper.network.NAFEnsemble.act`, or a method's policy built on it."""
 
     stateful = False
 
-    def __init__(self, act: Callable[[np.ndarray], np.ndarray], region: BoxRegion, n_learners: int,
-                 input_dim: int):
+    def __init__(self, act: EnsembleAct, region: BoxRegion, n_learners: int, input_dim: int):
         self.act, self.region = act, region
         self.n_learners = check_integer("n_learners", n_learners, 1)
         self.state_dim, self.input_dim = region.dim, int(input_dim)
@@ -84,8 +117,8 @@ class GreedyPolicy:
 
     def inputs_from(self, s: np.ndarray, inside: np.ndarray) -> np.ndarray:
         """The inputs for states already transformed by ``region.phi``: ``s`` (N, n), ``inside`` (N,)."""
-        u = self.act(s.reshape(self.n_learners, -1, self.state_dim))
-        u[~inside.reshape(self.n_learners, -1)] = 0.0
+        E = self.n_learners
+        u = greedy_inputs(self.act, s.reshape(E, -1, self.state_dim), inside.reshape(E, -1), self.input_dim)
         return u.reshape(-1, self.input_dim)
 
 

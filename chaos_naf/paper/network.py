@@ -98,6 +98,8 @@ class NAFEnsemble:
         self._tril_rows, self._tril_cols = rows.to(self.device), cols.to(self.device)
         self._numpy_views: list[np.ndarray] | None = None
         self._float64_copies: list[np.ndarray] | None = None
+        self._subset_key: tuple | None = None     # the learners of the last subset act() used
+        self._subset: list = []
 
     # ----------------------------------------------------------------------------------------- torch
     def _last_layer(self, s: torch.Tensor, params: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -131,19 +133,24 @@ class NAFEnsemble:
         return [p.detach().clone() for p in self.params]
 
     # ----------------------------------------------------------------------------------------- numpy
-    def act(self, s: np.ndarray, precision: str = "float32") -> np.ndarray:
+    def act(self, s: np.ndarray, precision: str = "float32", learners: np.ndarray | None = None) -> np.ndarray:
         """``mu(s)`` in numpy for states ``s`` of shape (E, n) → (E, m), or (E, B, n) → (E, B, m).
 
         numpy is several times faster than torch for this tiny per-step product. On CPU the numpy
         arrays are views of the torch weights, so they follow every optimiser step for free.
         ``precision="float64"`` evaluates the same weights in double precision (states, products and
         tanh): the policy of a controller whose precision is decided after training.
+
+        ``learners`` (sorted indices, E' of them) evaluates those learners only: ``s`` then holds
+        their states, (E', n) or (E', B, n). Every learner's product is a matrix of its own in the
+        batched product, so its inputs are the same numbers, bit for bit, whichever learners are
+        evaluated with it (``tests/test_network.py`` checks this).
         """
         s = np.asarray(s)
         single = s.ndim == 2
         if precision == "float64":
             h = (s[:, None, :] if single else s).astype(np.float64)
-            copies = self._float64_weights()
+            copies = self._weights_of("float64", learners)
             mu = numpy_policy(list(zip(copies[0::2], copies[1::2])), h, self.mu_scale, self.input_dim,
                               tanh_dtype=np.float64)
             return mu[:, 0] if single else mu
@@ -153,12 +160,31 @@ class NAFEnsemble:
         if h.shape[1] >= 32:
             # Many states per learner: torch's batched GEMM beats numpy's small-matrix loop.
             with torch.no_grad():
-                out = self._last_layer(torch.from_numpy(h).to(self.device), self.params)
+                out = self._last_layer(torch.from_numpy(h).to(self.device), self._weights_of("torch", learners))
                 mu = self.mu_scale * np.tanh(out[..., 1:1 + self.input_dim].cpu().numpy().astype(np.float64))
             return mu[:, 0] if single else mu
-        views = self._numpy_weights()
+        views = self._weights_of("float32", learners)
         mu = numpy_policy(list(zip(views[0::2], views[1::2])), h, self.mu_scale, self.input_dim)
         return mu[:, 0] if single else mu
+
+    def _weights_of(self, kind: str, learners: np.ndarray | None) -> list:
+        """The weights ``act`` multiplies by: numpy float32 views, float64 copies or the torch
+        tensors, of all learners or of ``learners`` only (a copy, kept until the weights change:
+        a closed loop asks for the same learners step after step)."""
+        weights = {"float32": self._numpy_weights, "float64": self._float64_weights,
+                   "torch": lambda: self.params}[kind]()
+        if learners is None:
+            return weights
+        key = (kind, np.asarray(learners, dtype=np.int64).tobytes())
+        if self._subset_key != key:
+            rows = np.asarray(learners, dtype=np.int64)
+            if kind == "torch":
+                index = torch.from_numpy(rows).to(self.device)
+                subset = [w.detach().index_select(0, index) for w in weights]
+            else:
+                subset = [w[rows] for w in weights]
+            self._subset_key, self._subset = key, subset
+        return self._subset
 
     def _numpy_weights(self) -> list[np.ndarray]:
         if self.device.type == "cpu":
@@ -178,6 +204,7 @@ class NAFEnsemble:
         """Call after an optimiser step: off the CPU the numpy copies must be refreshed, and the
         float64 copies always."""
         self._float64_copies = None
+        self._subset_key, self._subset = None, []
         if self.device.type != "cpu":
             self._numpy_views = None
 
