@@ -59,3 +59,23 @@ def test_bias_removal_without_retraining_reuses_the_paper_stage(tiny_config, tin
     np.testing.assert_array_equal(derived.bias, direct.bias)
     np.testing.assert_array_equal(derived.self_check_passed, direct.self_check_passed)
     np.testing.assert_array_equal(derived.first_attempt_policy_capture, direct.first_attempt_policy_capture)
+
+
+def test_an_ablation_row_is_computed_once_and_then_read(tmp_path, monkeypatch):
+    """A variant's row is stored whole: a second execution reads it (no probes, no evaluation)."""
+    import chaos_naf.runs.ablation as ablation
+
+    calls = []
+    row = {"capture": (0.5, 0.2, 0.8), "exact": (0.25, 0.05, 0.6), "wall_time_s": 12.5}
+    monkeypatch.setattr(ablation, "variant_result", lambda config, seeds, *a: calls.append(seeds) or "result")
+    monkeypatch.setattr(ablation, "ablation_row", lambda result: dict(row))
+    first = ablation.cached_ablation_row("paper", range(3), 4, tmp_path, progress=False)
+    again = ablation.cached_ablation_row("paper", range(3), 4, tmp_path, progress=False)
+    assert first == again == row and calls == [[0, 1, 2]]
+    [entry] = tmp_path.glob("ablation-row-*.npz")
+    ablation.cached_ablation_row("paper", range(3), 5, tmp_path, progress=False)   # another config
+    assert len(calls) == 2
+    entry.write_bytes(entry.read_bytes()[:40])                                    # damaged: computed again
+    assert ablation.cached_ablation_row("paper", range(3), 4, tmp_path, progress=False) == row
+    assert len(calls) == 3
+    assert ablation.cached_ablation_row("paper", range(3), 4, None, progress=False) == row and len(calls) == 4

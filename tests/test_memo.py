@@ -71,3 +71,88 @@ def test_workers_give_the_same_results_and_the_clock_counts_them(tmp_path):
 def test_workers_must_be_a_positive_integer(tmp_path):
     with pytest.raises(ValueError, match="workers"):
         compute_all([], workers=0)
+
+
+def test_a_bank_loop_is_stored_and_read_with_the_same_arrays_and_noise_stream(tmp_path):
+    """cached_bank_over_starts: bitwise bank_over_starts, computed once; a noise generator leaves the
+    read in the state the computed loop left it; another plant, controller state or option is
+    another entry; a notebook's own class is never stored."""
+    from chaos_naf.ours.bank import bank_over_starts
+    from chaos_naf.ours.baselines import DelayedFeedbackController, OGYController, dlqr_gain, linearize
+    from chaos_naf.paper.region import BoxRegion
+    from chaos_naf.paper.systems import GumowskiMira
+    from chaos_naf.runs.evaluations import cached_bank_over_starts
+
+    system, target = GumowskiMira(), np.array([1.0, 0.0])
+    A, B = linearize(system, target)
+    group = [OGYController(dlqr_gain(A, B), target, radius=r) for r in (0.05, 0.2)]
+    starts = target + np.random.default_rng(0).uniform(-0.3, 0.3, (6, 2))
+    options = dict(target=target, noise_sigma=1e-4, u_max=0.5)
+    direct_rng, rng = np.random.default_rng(3), np.random.default_rng(3)
+    direct = bank_over_starts(system, group, starts, 300, rng=direct_rng, **options)
+    next_draw = direct_rng.random()                  # the loop's noise came before it
+    assert next_draw != np.random.default_rng(3).random()
+    CACHE_LOG.clear()
+    first = cached_bank_over_starts(system, group, starts, 300, tmp_path, rng=rng, **options)
+    assert rng.random() == next_draw
+    rng = np.random.default_rng(3)
+    again = cached_bank_over_starts(system, group, starts, 300, tmp_path, rng=rng, **options)
+    assert rng.random() == next_draw
+    assert CACHE_LOG == [("bank-loop", False), ("bank-loop", True)] and len(list(tmp_path.glob("bank-loop-*"))) == 1
+    for out in (first, again):
+        assert set(out) == set(direct)
+        for name, value in direct.items():
+            np.testing.assert_array_equal(out[name], value)
+    cached_bank_over_starts(GumowskiMira(input_gain=0.08), group, starts, 300, tmp_path, target=target)
+    cached_bank_over_starts(system, group[:1], starts, 300, tmp_path, target=target)
+    cached_bank_over_starts(system, group[:1], starts, 300, tmp_path, target=target, u_max=0.4)
+    dfc = DelayedFeedbackController(np.array([[0.2, -0.1]]), BoxRegion.around(target, 1.0))
+    cached_bank_over_starts(system, [dfc], starts, 300, tmp_path, target=target)
+    assert len(list(tmp_path.glob("bank-loop-*"))) == 5
+    dfc(starts + 0.01)                  # a stateful controller's state from its last use: the same entry
+    CACHE_LOG.clear()
+    cached_bank_over_starts(system, [dfc], starts, 300, tmp_path, target=target)
+    assert CACHE_LOG == [("bank-loop", True)]
+
+    class Notebooks(GumowskiMira):   # defined outside the package: computed, not stored
+        pass
+
+    out = cached_bank_over_starts(Notebooks(), group, starts, 50, tmp_path, target=target)
+    assert len(list(tmp_path.glob("bank-loop-*"))) == 5 and out["final_state"].shape == (2, 6, 2)
+
+
+def test_a_closed_loop_is_stored_and_read_as_the_same_closed_loop(tmp_path):
+    from chaos_naf.ours.baselines import OGYController, dlqr_gain, linearize
+    from chaos_naf.paper.evaluation import closed_loop
+    from chaos_naf.paper.systems import GumowskiMira
+    from chaos_naf.runs.evaluations import cached_closed_loop
+
+    system, target = GumowskiMira(), np.array([1.0, 0.0])
+    ogy = OGYController(dlqr_gain(*linearize(system, target)), target, radius=0.1)
+    starts = target + np.random.default_rng(1).uniform(-0.4, 0.4, (5, 2))
+    options = dict(target=target, settle_window=20, settle_tol=1e-9)
+    direct = closed_loop(system, ogy, starts, 400, **options)
+    CACHE_LOG.clear()
+    loops = [cached_closed_loop(system, ogy, starts, 400, tmp_path, **options) for _ in range(2)]
+    assert CACHE_LOG == [("loop", False), ("loop", True)]
+    for loop in loops:
+        assert set(loop) == set(direct) and loop.trajectory is None
+        for name in direct:
+            np.testing.assert_array_equal(loop[name], direct[name])
+
+
+def test_a_region_estimate_is_stored_and_read_as_the_same_estimate(tmp_path):
+    from chaos_naf.paper.region import estimate_fixed_points
+    from chaos_naf.paper.systems import GumowskiMira
+    from chaos_naf.runs.book import cached_estimate
+
+    options = dict(n_initial=1000, n_steps=4000, eps=0.03, p=np.inf, seed=2)
+    direct = estimate_fixed_points(GumowskiMira(), **options)
+    CACHE_LOG.clear()
+    estimates = [cached_estimate(GumowskiMira(), tmp_path, **options) for _ in range(2)]
+    cached_estimate(GumowskiMira(eta=-0.79), tmp_path, **options)          # another plant: another entry
+    assert CACHE_LOG == [("estimate", False), ("estimate", True), ("estimate", False)]
+    for estimate in estimates:
+        assert estimate.n_observed == direct.n_observed and isinstance(estimate.n_observed, int)
+        for name in ("samples", "cluster_labels", "cluster_means", "cluster_sizes"):
+            np.testing.assert_array_equal(getattr(estimate, name), getattr(direct, name))

@@ -3,13 +3,16 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
+
 from ..ours.bias_removal import BiasRemovalResult, retrain_failures
 from ..ours.methods import Config
 from .cache import cached_train
+from .memo import computation, compute_all
 from .outcomes import (EXACT_DISTANCE, EXACT_INPUT, captures, exact, precise, precise_from_reference_start,
                        share_confidence_interval)
 
-__all__ = ["ABLATIONS", "ablation_config", "ablation_row", "run_ablations", "variant_result"]
+__all__ = ["ABLATIONS", "ablation_config", "ablation_row", "cached_ablation_row", "run_ablations", "variant_result"]
 
 #: The bias removal in the network's own float32 precision with fixed probe stages (as first published here).
 FLOAT32_PROBES = dict(probe_precision="float32", probe_tolerance=1e-6, probe_refinements=0, self_check_distance=None)
@@ -82,10 +85,36 @@ def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", pro
     return result
 
 
+#: The modules an ablation row runs besides the method wings (part of its cache key).
+ROW_SOURCES = ("runs/ablation.py", "runs/cache.py", "runs/outcomes.py", "runs/parallel.py", "runs/result_arrays.py")
+
+
+def cached_ablation_row(name: str, seeds: Sequence[int], behaviours: int, cache_dir="_cache",
+                        progress: bool = True, workers: int | None = None) -> dict:
+    """:func:`ablation_row` of one variant, stored as a whole (``{cache_dir}/ablation-row-{key}.npz``,
+    :mod:`chaos_naf.runs.memo`): the probes and the final evaluations of a variant that only
+    post-processes a stored training (:func:`variant_result`) are computed once, not at every
+    execution of the chapter. ``cache_dir=None``: computed, nothing stored."""
+    config = ablation_config(name, behaviours)
+    seeds = [int(s) for s in seeds]
+
+    def compute() -> dict:
+        row = ablation_row(variant_result(config, seeds, cache_dir, progress, workers))
+        return {key: np.asarray(value, dtype=float) for key, value in row.items()}
+
+    if cache_dir is None:
+        arrays = compute()
+    else:
+        key_data = {"variant": name, "config": config.to_dict(), "seeds": seeds}
+        entry = computation("ablation-row", key_data, compute, cache_dir, sources=ROW_SOURCES,
+                            required=("wall_time_s", "capture", "exact"))
+        [(arrays, _)] = compute_all([entry])
+    return {key: float(value) if value.ndim == 0 else tuple(float(v) for v in value)
+            for key, value in arrays.items()}
+
+
 def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, cache_dir="_cache",
                   progress: bool = True, workers: int | None = None) -> dict:
-    """Every variant on the same seeds (:func:`variant_result`, each trained on ``workers``
+    """Every variant on the same seeds (:func:`cached_ablation_row`, each trained on ``workers``
     processes), as name → row."""
-    return {name: ablation_row(variant_result(ablation_config(name, behaviours), seeds, cache_dir, progress,
-                                              workers))
-            for name in names}
+    return {name: cached_ablation_row(name, seeds, behaviours, cache_dir, progress, workers) for name in names}

@@ -2,13 +2,20 @@
 They train on every core available (:func:`~chaos_naf.runs.parallel.train_in_parallel`)."""
 from __future__ import annotations
 
+import hashlib
+import pickle
 import time
+
+import numpy as np
 
 from ..ours.methods import Config
 from ..paper.algorithm import TrainingResult
+from ..paper.region import RegionEstimate, estimate_fixed_points
 from .cache import CACHE_LOG, cached_train
+from .memo import computation, compute_all
 
-__all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run", "ChapterClock"]
+__all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run", "cached_estimate",
+           "ChapterClock"]
 
 #: 100 learners, as the paper's learning curve (Fig. 6).
 BOOK_SEEDS = tuple(range(100))
@@ -34,10 +41,32 @@ def improved_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
     return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress, workers=None)
 
 
+def cached_estimate(system, cache_dir="_cache", **options) -> RegionEstimate:
+    """:func:`~chaos_naf.paper.region.estimate_fixed_points` ``(system, **options)``, stored as
+    ``{cache_dir}/estimate-{key}.npz`` (:mod:`chaos_naf.runs.memo`; the key: the pickled plant and
+    the options): chapter 2 estimates the fixed point some ninety times, from up to 8·10^7 updates
+    each, and reads them on every later execution. The same arrays as the function's."""
+    if type(system).__module__.split(".")[0] != "chaos_naf":     # code no key covers: not stored
+        return estimate_fixed_points(system, **options)
+    plain = {k: np.asarray(v).tolist() if isinstance(v, (tuple, list, np.ndarray)) else v for k, v in options.items()}
+    key = {"system": hashlib.sha256(pickle.dumps(system, protocol=4)).hexdigest(), "options": plain}
+
+    def compute() -> dict:
+        estimate = estimate_fixed_points(system, **options)
+        return {name: np.asarray(value) for name, value in estimate._asdict().items()}
+
+    [(arrays, _)] = compute_all([computation("estimate", key, compute, cache_dir, required=RegionEstimate._fields)])
+    return RegionEstimate(**{name: arrays[name] for name in RegionEstimate._fields[:-1]},
+                          n_observed=int(arrays["n_observed"]))
+
+
 #: How the cache log's kinds read in a chapter's summary (singular, plural).
 _KINDS = {"train": ("training run", "training runs"), "relearn": ("re-learning stage", "re-learning stages"),
           "evaluation": ("closed-loop evaluation", "closed-loop evaluations"),
-          "probe": ("fixed-point probe", "fixed-point probes"), "sb3-learner": ("SB3 learner", "SB3 learners")}
+          "probe": ("fixed-point probe", "fixed-point probes"), "sb3-learner": ("SB3 learner", "SB3 learners"),
+          "ablation-row": ("ablation variant", "ablation variants"),
+          "bank-loop": ("batched closed loop", "batched closed loops"), "loop": ("closed loop", "closed loops"),
+          "estimate": ("region estimate", "region estimates")}
 
 
 def _counted(kinds: list[str]) -> str:

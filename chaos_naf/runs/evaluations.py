@@ -7,29 +7,39 @@ execution (:mod:`chaos_naf.runs.memo`).
   summarised by ``closed_loop_metrics``), one ``.npz`` per group;
 * :func:`probe_fixed_points` — the bias-removal method's closed-loop fixed-point probe
   (:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point`) of any policy ensemble with ``act``;
+* :func:`cached_bank_over_starts`, :func:`cached_closed_loop` —
+  :func:`~chaos_naf.ours.bank.bank_over_starts` and ``closed_loop`` (any of the package's
+  controllers and plants, perturbations included), stored whole;
 * :func:`evaluation_starts`, :func:`with_bias` — the same starts for every learner; the same
   controllers with a bias removed.
 
 An evaluation's key hashes the controllers themselves (weights, bias, precision, region), the
 plant, the starts, the steps, the target and the settle settings; a probe's key the weights, the
-plant, the region and the probe settings; both this module's source besides what
-:mod:`~chaos_naf.runs.memo` always covers.
+plant, the region and the probe settings; a bank loop's the pickled plant and controllers (their
+whole state), the starts, the steps and every option; all of them this module's source besides
+what :mod:`~chaos_naf.runs.memo` always covers.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
+import hashlib
+import json
+import pickle
 from typing import Sequence
 
 import numpy as np
 
-from ..ours.bank import ControllerBank
+from ..ours.bank import ControllerBank, bank_over_starts
 from ..ours.bias_removal import FixedPointProbe, closed_loop_fixed_point
 from ..paper.controller import Controller
-from ..paper.evaluation import closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
+from ..paper.evaluation import ClosedLoop, closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
 from .memo import array_digest, compute_all, computation, system_description
 
-__all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "evaluation_starts",
-           "with_bias", "controllers_digest"]
+__all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "cached_bank_over_starts",
+           "cached_closed_loop",
+           "evaluation_starts", "with_bias", "controllers_digest"]
 
 #: Evaluations hold a start whose state moved less than SETTLE_TOL over SETTLE_WINDOW steps
 #: (:func:`~chaos_naf.paper.evaluation.closed_loop`): x_K of K = 10800 steps misplaced by at most
@@ -112,6 +122,84 @@ def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: i
                                         sources=_SOURCES))
     return {name: (FixedPointProbe(**{f: arrays[f] for f in FixedPointProbe._fields}), hit)
             for name, (arrays, hit) in zip(networks, compute_all(computations, workers))}
+
+
+def _package_made(obj) -> bool:
+    """Whether ``obj`` is an instance of a class of this package (whose code every key covers)."""
+    return type(obj).__module__.split(".")[0] == "chaos_naf"
+
+
+def _reset_copy(controller, starts: np.ndarray):
+    twin = copy.deepcopy(controller)
+    twin.reset(starts)
+    return twin
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return value
+
+
+def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, cache_dir, **options) -> dict:
+    """:func:`~chaos_naf.ours.bank.bank_over_starts` ``(system, controllers, starts, steps,
+    **options)``, stored as ``{cache_dir}/bank-loop-{key}.npz``: the same arrays, computed once.
+
+    The key is the sha256 of the pickled plant and controllers (every parameter and every piece of
+    state they hold; a stateful one as the loop's reset leaves it), the starts, the steps and the
+    options; an observation-noise generator (``rng``) enters by its state, and a stored result also
+    holds the state the loop left it in, which the generator is given on a read: the next draw is
+    the same, read or computed. A plant or controller of a class defined outside the package (a
+    notebook's own) has code no key covers: its loop is computed, never stored; so is every loop
+    with ``cache_dir=None``."""
+    return _stored_loop("bank-loop", bank_over_starts, system, list(controllers), starts, steps, cache_dir, options,
+                        ("final_state", "final_input", "last_move", "final_error"))
+
+
+def _one_loop(system, controllers, starts, steps, **options) -> dict:
+    return dict(closed_loop(system, controllers[0], starts, steps, **options))
+
+
+def cached_closed_loop(system, controller, starts, steps: int, cache_dir, **options) -> ClosedLoop:
+    """:func:`~chaos_naf.paper.evaluation.closed_loop` ``(system, controller, starts, steps,
+    **options)`` of one controller, stored as ``{cache_dir}/loop-{key}.npz`` with the key and the
+    rules of :func:`cached_bank_over_starts`: the same :class:`ClosedLoop`, computed once."""
+    arrays = _stored_loop("loop", _one_loop, system, [controller], starts, steps, cache_dir, options,
+                          ("final_state", "final_input", "last_move", "diverged", "final_abs_u"))
+    return ClosedLoop(**{f.name: arrays.get(f.name) for f in dataclasses.fields(ClosedLoop)})
+
+
+def _stored_loop(kind: str, run, system, controllers: list, starts, steps: int, cache_dir, options: dict,
+                 required: tuple) -> dict:
+    """``run(system, controllers, starts, steps, **options)`` (a dict of arrays) through the store."""
+    rng = options.get("rng")
+    if cache_dir is None or not all(_package_made(o) for o in (system, *controllers)):
+        return run(system, controllers, starts, steps, **options)
+    starts = np.asarray(starts, dtype=float)
+    plain = {k: _jsonable(v) for k, v in options.items() if k != "rng"}
+    # A stateful controller (delayed feedback) enters as the loop starts it: reset on the starts.
+    as_started = [_reset_copy(c, starts) if c.stateful else c for c in controllers]
+    key = {"objects": hashlib.sha256(pickle.dumps((system, as_started), protocol=4)).hexdigest(),
+           "starts": array_digest([starts]), "steps": int(steps), "options": plain,
+           "rng": None if rng is None else rng.bit_generator.state}
+
+    def compute() -> dict:
+        arrays = dict(run(system, controllers, starts, steps, **options))
+        if rng is not None:
+            arrays["rng_state_after"] = np.array(json.dumps(rng.bit_generator.state))
+        return arrays
+
+    entry = computation(kind, json.loads(json.dumps(key, default=_jsonable)), compute, cache_dir,
+                        cost=len(controllers) * len(starts), sources=_SOURCES,
+                        required=required + (("rng_state_after",) if rng is not None else ()))
+    [(arrays, _)] = compute_all([entry])
+    arrays = dict(arrays)
+    state = arrays.pop("rng_state_after", None)
+    if rng is not None:
+        rng.bit_generator.state = json.loads(str(state))
+    return arrays
 
 
 def evaluation_starts(task, config, count: int, seed: int) -> np.ndarray:
