@@ -114,8 +114,10 @@ def biased_act(network, bias: np.ndarray, precision: str = "float32"):
     """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n),
     the network evaluated in ``precision``."""
     def act(s, learners=None):
-        mu = network.act(s, precision, learners=learners)
-        own = bias if learners is None else bias[learners]
+        if learners is None:
+            mu, own = network.act(s, precision), bias
+        else:
+            mu, own = network.act(s, precision, learners=learners), bias[learners]
         return mu - (own if mu.ndim == 2 else own[:, None, :])
     return act
 
@@ -138,8 +140,10 @@ def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, st
     system, region, _, _ = task
     E, J, _ = shift.shape
     n, m = system.state_dim, system.input_dim
-    def shifted(s, learners=None):
-        return network.act(s, precision, learners=learners) - (shift if learners is None else shift[learners])
+    def shifted(s, learners=None):   # learners only where some are idle: any act(s, precision) serves E = 1
+        if learners is None:
+            return network.act(s, precision) - shift
+        return network.act(s, precision, learners=learners) - shift[learners]
 
     policy = GreedyPolicy(shifted, region, E, m)
     x = np.broadcast_to(start[:, None, :], (E, J, n)).reshape(E * J, n)

@@ -139,8 +139,8 @@ class AlgorithmConfig:
     """Not in the paper (it says only "an Ornstein–Uhlenbeck process"): rate theta of the discrete
     OU process, the value of the DDPG paper."""
     ou_sigma: float = 0.2
-    """Not in the paper: OU scale sigma (DDPG's 0.2). A prototype learned with 0.2–0.5 and mostly
-    failed with 0.05."""
+    """Not in the paper: OU scale sigma (DDPG's 0.2; the ``bias-removal`` method uses 0.5, and
+    chapter 4's exercise runs the trained policies under other scales)."""
     init_low: tuple = (-3.0, -3.0)
     """Not in the paper: each behaviour starts uniformly in the box [init_low, init_high], which
     lies in the attractor's basin, then runs ``start_burn_in`` uncontrolled steps onto the attractor."""

@@ -66,7 +66,9 @@ class EnsembleAct(Protocol):
     :class:`GreedyPolicy`: ``act(s)`` maps (E, B, n) to inputs (E, B, m); ``act(s, learners=rows)``
     answers for the learners ``rows`` only (sorted indices, ``s`` then (E', B, n)), with the same
     numbers for each of them as ``act`` of all E gives: a learner's inputs depend on its own
-    weights and states alone (:meth:`~chaos_naf.paper.network.NAFEnsemble.act` is one)."""
+    weights and states alone (:meth:`~chaos_naf.paper.network.NAFEnsemble.act` is one).
+    ``learners`` is passed only when some learners, not all, have a state in D: for one learner
+    (E = 1) any ``act(s)`` serves."""
 
     def __call__(self, s: np.ndarray, learners: np.ndarray | None = None) -> np.ndarray: ...
 
