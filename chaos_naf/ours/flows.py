@@ -65,6 +65,10 @@ class RosslerReturnMap(ControlledMap):
     state_dim = 2
     input_dim = 1
     name = "rossler-return-map"
+    #: One solve_ivp call integrates the whole batch with shared adaptive steps: a row's return
+    #: depends, at rounding level, on the rows integrated with it (so training keeps its learners
+    #: in one process, :func:`~chaos_naf.runs.parallel.train_in_parallel`).
+    rows_independent = False
 
     #: Time integrated without event detection before the section events are watched: a start on
     #: ``Σ`` lies on ``y = 0`` itself. The flow turns about the z axis at an angular speed near 1,

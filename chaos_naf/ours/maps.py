@@ -131,6 +131,7 @@ class Rescaled(ControlledMap):
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"scale must be a positive finite number; got {scale!r}")
         self.plant, self.center, self.scale = plant, center, float(scale)
+        self.rows_independent = plant.rows_independent   # the plant's batches, in other units
         self.state_dim, self.input_dim = plant.state_dim, plant.input_dim
         self.name = f"{plant.name}-rescaled"
 

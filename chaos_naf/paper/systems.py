@@ -28,6 +28,11 @@ class ControlledMap(ABC):
     #: A start whose closed loop the evaluation reports separately (the paper's Fig. 7 start for
     #: the Gumowski–Mira map), or None. It must lie in the map's basin.
     reference_start: np.ndarray | None = None
+    #: Whether each row of a batch steps as it would alone (bit for bit), as for any map evaluated
+    #: elementwise. Then a learner's run does not depend on the other learners stepped with it,
+    #: and training may split the learners over processes; a map that integrates a batch together
+    #: (one adaptive ODE solve for all rows) sets False.
+    rows_independent: bool = True
 
     def step(self, x, u=None) -> np.ndarray:
         """One step for N states at once: ``x`` of shape (N, n), ``u`` of shape (N, m) or None (u = 0).

@@ -42,11 +42,14 @@ def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dic
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
     """:func:`chaos_naf.train` with the learners split over ``workers`` processes (default: the
-    cores available; 1 runs in this process). Bitwise the result of one process; ``wall_time_s``
+    cores available; 1 runs in this process; always 1 for a plant whose rows are not independent,
+    ``ControlledMap.rows_independent``). Bitwise the result of one process; ``wall_time_s``
     is the wall time of the whole run. With ``progress``, the first worker shows its bar."""
     seeds = check_seeds(seeds)
     workers = default_workers() if workers is None else check_integer("workers", workers, 1)
     workers = min(workers, len(seeds))
+    if task is not None and not task.system.rows_independent:
+        workers = 1     # its learners step together (ControlledMap.rows_independent): not split
     if workers <= 1:
         return train(config, seeds, task=task, progress=progress)
     started = time.perf_counter()
