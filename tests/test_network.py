@@ -201,3 +201,24 @@ def test_evaluate_matches_forward(net):
 def test_bad_architecture_rejected(kwargs):
     with pytest.raises(ValueError):
         NAFEnsemble(gens(0), **kwargs)
+
+
+@pytest.mark.parametrize("B", [1, 8, 31, 32, 64])   # numpy's stacked product (B < 32) and torch's (B >= 32)
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_act_of_some_learners_is_bitwise_their_rows_of_act_of_all(B, precision):
+    """act(s, learners=rows) gives each learner the numbers act of all E gives it (the greedy
+    evaluation skips idle learners on this), and a weight change reaches the kept subset."""
+    E = 12
+    network = NAFEnsemble([np.random.default_rng(s) for s in range(E)], 2, 1)
+    rng = np.random.default_rng(7)
+    s = rng.uniform(-1, 1, (E, B, 2)).astype(np.float32)
+    full = network.act(s, precision)
+    for _ in range(10):
+        rows = np.sort(rng.choice(E, rng.integers(1, E), replace=False))
+        np.testing.assert_array_equal(network.act(s[rows], precision, learners=rows), full[rows])
+    rows = np.array([1, 4])
+    network.act(s[rows], precision, learners=rows)
+    with torch.no_grad():
+        network.params[0].mul_(0.5)
+    network.weights_changed()
+    np.testing.assert_array_equal(network.act(s[rows], precision, learners=rows), network.act(s, precision)[rows])

@@ -2,8 +2,6 @@
 They train on every core available (:func:`~chaos_naf.runs.parallel.train_in_parallel`)."""
 from __future__ import annotations
 
-import hashlib
-import pickle
 import time
 
 import numpy as np
@@ -12,7 +10,7 @@ from ..ours.methods import Config
 from ..paper.algorithm import TrainingResult
 from ..paper.region import RegionEstimate, estimate_fixed_points
 from .cache import CACHE_LOG, cached_train
-from .memo import computation, compute_all
+from .memo import computation, compute_all, key_value, made_by_package, pickled_digest
 
 __all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run", "cached_estimate",
            "ChapterClock"]
@@ -46,10 +44,9 @@ def cached_estimate(system, cache_dir="_cache", **options) -> RegionEstimate:
     ``{cache_dir}/estimate-{key}.npz`` (:mod:`chaos_naf.runs.memo`; the key: the pickled plant and
     the options): chapter 2 estimates the fixed point some ninety times, from up to 8·10^7 updates
     each, and reads them on every later execution. The same arrays as the function's."""
-    if type(system).__module__.split(".")[0] != "chaos_naf":     # code no key covers: not stored
+    if not made_by_package(system):     # code no key covers: computed, not stored
         return estimate_fixed_points(system, **options)
-    plain = {k: np.asarray(v).tolist() if isinstance(v, (tuple, list, np.ndarray)) else v for k, v in options.items()}
-    key = {"system": hashlib.sha256(pickle.dumps(system, protocol=4)).hexdigest(), "options": plain}
+    key = key_value({"system": pickled_digest(system), "options": options})
 
     def compute() -> dict:
         estimate = estimate_fixed_points(system, **options)

@@ -24,9 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import hashlib
 import json
-import pickle
 from typing import Sequence
 
 import numpy as np
@@ -35,11 +33,11 @@ from ..ours.bank import ControllerBank, bank_over_starts
 from ..ours.bias_removal import FixedPointProbe, closed_loop_fixed_point
 from ..paper.controller import Controller
 from ..paper.evaluation import ClosedLoop, closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
-from .memo import array_digest, compute_all, computation, system_description
+from .memo import (array_digest, compute_all, computation, key_value, made_by_package, pickled_digest,
+                   system_description)
 
 __all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "cached_bank_over_starts",
-           "cached_closed_loop",
-           "evaluation_starts", "with_bias", "controllers_digest"]
+           "cached_closed_loop", "evaluation_starts", "with_bias", "controllers_digest"]
 
 #: Evaluations hold a start whose state moved less than SETTLE_TOL over SETTLE_WINDOW steps
 #: (:func:`~chaos_naf.paper.evaluation.closed_loop`): x_K of K = 10800 steps misplaced by at most
@@ -124,23 +122,10 @@ def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: i
             for name, (arrays, hit) in zip(networks, compute_all(computations, workers))}
 
 
-def _package_made(obj) -> bool:
-    """Whether ``obj`` is an instance of a class of this package (whose code every key covers)."""
-    return type(obj).__module__.split(".")[0] == "chaos_naf"
-
-
 def _reset_copy(controller, starts: np.ndarray):
     twin = copy.deepcopy(controller)
     twin.reset(starts)
     return twin
-
-
-def _jsonable(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    return value
 
 
 def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, cache_dir, **options) -> dict:
@@ -175,13 +160,13 @@ def _stored_loop(kind: str, run, system, controllers: list, starts, steps: int, 
                  required: tuple) -> dict:
     """``run(system, controllers, starts, steps, **options)`` (a dict of arrays) through the store."""
     rng = options.get("rng")
-    if cache_dir is None or not all(_package_made(o) for o in (system, *controllers)):
+    if cache_dir is None or not all(made_by_package(o) for o in (system, *controllers)):
         return run(system, controllers, starts, steps, **options)
     starts = np.asarray(starts, dtype=float)
-    plain = {k: _jsonable(v) for k, v in options.items() if k != "rng"}
+    plain = {k: v for k, v in options.items() if k != "rng"}
     # A stateful controller (delayed feedback) enters as the loop starts it: reset on the starts.
     as_started = [_reset_copy(c, starts) if c.stateful else c for c in controllers]
-    key = {"objects": hashlib.sha256(pickle.dumps((system, as_started), protocol=4)).hexdigest(),
+    key = {"objects": pickled_digest((system, as_started)),
            "starts": array_digest([starts]), "steps": int(steps), "options": plain,
            "rng": None if rng is None else rng.bit_generator.state}
 
@@ -191,7 +176,7 @@ def _stored_loop(kind: str, run, system, controllers: list, starts, steps: int, 
             arrays["rng_state_after"] = np.array(json.dumps(rng.bit_generator.state))
         return arrays
 
-    entry = computation(kind, json.loads(json.dumps(key, default=_jsonable)), compute, cache_dir,
+    entry = computation(kind, key_value(key), compute, cache_dir,
                         cost=len(controllers) * len(starts), sources=_SOURCES,
                         required=required + (("rng_state_after",) if rng is not None else ()))
     [(arrays, _)] = compute_all([entry])

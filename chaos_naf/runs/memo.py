@@ -27,6 +27,7 @@ import hashlib
 import importlib.metadata
 import json
 import multiprocessing
+import pickle
 import platform
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -40,7 +41,7 @@ from ..paper.files import write_npz_atomically
 from .cache import CACHE_LOG
 
 __all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest", "source_digest",
-           "system_description"]
+           "system_description", "made_by_package", "pickled_digest", "key_value"]
 
 _PACKAGE = Path(__file__).resolve().parent.parent
 
@@ -86,6 +87,31 @@ def array_digest(arrays) -> str:
         digest.update(f"{a.dtype.str}{a.shape}".encode())
         digest.update(a.tobytes())
     return digest.hexdigest()
+
+
+def made_by_package(obj) -> bool:
+    """Whether ``obj`` is an instance of a class of this package, whose code every key covers (a
+    class defined elsewhere, e.g. in a notebook, has code no key covers: its results are not stored)."""
+    return type(obj).__module__.split(".")[0] == "chaos_naf"
+
+
+def pickled_digest(obj) -> str:
+    """sha256 of ``obj`` pickled: every parameter and every piece of state it holds."""
+    return hashlib.sha256(pickle.dumps(obj, protocol=4)).hexdigest()
+
+
+def key_value(value):
+    """``value`` as JSON for a key: numpy arrays and scalars as lists and numbers, inf kept (as
+    JSON's Infinity), nested containers converted throughout."""
+    if isinstance(value, dict):
+        return {str(k): key_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [key_value(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return key_value(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def system_description(system) -> dict:
