@@ -66,13 +66,18 @@ class BatchedAdam:
         t = self.steps.clamp(min=1)
         correction1 = (1 - beta1 ** t).to(self.params[0].dtype)
         correction2 = (1 - beta2 ** t).to(self.params[0].dtype)
+        every = bool(active.all())      # the usual case: the same numbers without the masks
         for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq):
             mask = active.view(-1, *([1] * (p.dim() - 1)))
             shape = (-1, *([1] * (p.dim() - 1)))
-            m.copy_(torch.where(mask, beta1 * m + (1 - beta1) * g, m))
-            v.copy_(torch.where(mask, beta2 * v + (1 - beta2) * g * g, v))
+            if every:
+                m.mul_(beta1).add_((1 - beta1) * g)
+                v.mul_(beta2).add_((1 - beta2) * g * g)
+            else:
+                m.copy_(torch.where(mask, beta1 * m + (1 - beta1) * g, m))
+                v.copy_(torch.where(mask, beta2 * v + (1 - beta2) * g * g, v))
             update = (m / correction1.view(shape)) / ((v / correction2.view(shape)).sqrt() + self.eps)
-            p.sub_(torch.where(mask, self.lr * update, torch.zeros_like(update)))
+            p.sub_(self.lr * update if every else torch.where(mask, self.lr * update, torch.zeros_like(update)))
 
     @torch.no_grad()
     def reset(self, rows: Sequence[int]) -> None:
@@ -174,11 +179,15 @@ class Learners:
         loss = (loss_per_learner * active).sum()
         grads = torch.autograd.grad(loss, self.network.params)
         self.optimiser.step(grads, active)                               # line 13
+        every = bool(active_learners.all())
         with torch.no_grad():                                            # line 14, Eq. (13)
             for theta, theta_minus in zip(self.network.params, self.target):
-                mask = active.view(-1, *([1] * (theta.dim() - 1)))
-                theta_minus.copy_(torch.where(mask, config.beta * theta + (1 - config.beta) * theta_minus,
-                                              theta_minus))
+                soft = config.beta * theta + (1 - config.beta) * theta_minus
+                if every:
+                    theta_minus.copy_(soft)
+                else:
+                    mask = active.view(-1, *([1] * (theta.dim() - 1)))
+                    theta_minus.copy_(torch.where(mask, soft, theta_minus))
         self.network.weights_changed()
         losses[active_learners] = loss_per_learner.detach().cpu().numpy()[active_learners]
         return losses
