@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..paper.algorithm import LearnerStreams, TrainingResult, greedy_metrics, torch_threads_for, train, value_extremes
+from ..paper.algorithm import (Evaluations, LearnerStreams, TrainingResult, greedy_metrics, torch_threads_for, train,
+                               value_extremes)
 from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
 from ..paper.task import make_task
 from .restarts import CaptureCheckRestarts
@@ -423,22 +424,22 @@ def self_check(result) -> np.ndarray:
 
 
 def train_bias_removal(config, seeds, *, task=None, progress: bool = True, initial_params=None,
-                       hooks=()) -> BiasRemovalResult:
+                       hooks=(), evaluations=Evaluations) -> BiasRemovalResult:
     """The ``bias-removal`` method: Algorithm 1 with the method's settings and
     :class:`~chaos_naf.ours.restarts.CaptureCheckRestarts`, then :func:`retrain_failures` (the probe,
     the bias removal, the self-check and the retraining of learners that fail it)."""
     with torch_threads_for(config):
         task = task if task is not None else make_task(config)
-        result = _first_stage(config, seeds, task, progress, initial_params, hooks)
-        retrain_failures(result, lambda retry_seeds: _first_stage(config, retry_seeds, task, progress, None, hooks),
-                         progress)
+        result = _first_stage(config, seeds, task, progress, initial_params, hooks, evaluations)
+        retrain_failures(result, lambda retry_seeds: _first_stage(config, retry_seeds, task, progress, None, hooks,
+                                                                  evaluations), progress)
     return result
 
 
-def _first_stage(config, seeds, task, progress, initial_params, hooks) -> BiasRemovalResult:
+def _first_stage(config, seeds, task, progress, initial_params, hooks, evaluations) -> BiasRemovalResult:
     restarts = CaptureCheckRestarts(config.restart_checks, config.behaviours)
     stage = train(config, seeds, task=task, progress=progress, initial_params=initial_params,
-                  hooks=[restarts, *hooks])
+                  hooks=[restarts, *hooks], evaluations=evaluations)
     return BiasRemovalResult.from_stage(stage, restarts=restarts.counts)
 
 

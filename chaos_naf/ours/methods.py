@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
 from ..paper import algorithm
-from ..paper.algorithm import TrainingResult
+from ..paper.algorithm import Evaluations, TrainingResult
 from ..paper.config import AlgorithmConfig, ConfigError, checked_init
 from ..paper.task import Task
 from ..paper.validation import check_integer, check_number, check_seeds
@@ -123,7 +123,7 @@ class Config(AlgorithmConfig):
 class Method:
     """A training method: what it is, the settings it changes from the defaults, and what runs.
 
-    ``run(config, seeds, *, task, progress, initial_params, hooks)`` returns a ``result_type``."""
+    ``run(config, seeds, *, task, progress, initial_params, hooks, evaluations)`` returns a ``result_type``."""
 
     name: str
     description: str
@@ -150,12 +150,14 @@ METHOD_SETTINGS = {name: dict(method.settings) for name, method in METHODS.items
 
 
 def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=None, progress: bool = True,
-          initial_params=None, hooks=()) -> TrainingResult:
+          initial_params=None, hooks=(), evaluations=None) -> TrainingResult:
     """Train ``len(seeds)`` learners with the method ``config.method`` (see :data:`METHODS`).
 
     ``task`` (:func:`~chaos_naf.paper.task.make_task`) replaces the config's Gumowski–Mira task;
     ``initial_params`` warm-starts the learners (see :func:`chaos_naf.paper.algorithm.train`);
-    ``hooks`` are called at the end of every behaviour. Returns the method's ``result_type``."""
+    ``hooks`` are called at the end of every behaviour; ``evaluations`` (None: in this process)
+    computes the greedy evaluations (:class:`~chaos_naf.paper.algorithm.Evaluations`).
+    Returns the method's ``result_type``."""
     config = Config() if config is None else config
     if not isinstance(config, Config):
         raise ValueError(f"config must be a chaos_naf.Config; got {type(config).__name__}")
@@ -165,4 +167,4 @@ def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=Non
     dims = (task.system.state_dim, task.system.input_dim) if task is not None else (2, 1)
     config.check_memory(len(seeds), *dims, name="len(seeds)")       # before anything is allocated
     return METHODS[config.method].run(config, seeds, task=task, progress=progress, initial_params=initial_params,
-                                      hooks=hooks)
+                                      hooks=hooks, evaluations=evaluations or Evaluations)

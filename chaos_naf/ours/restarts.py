@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..paper.algorithm import BehaviourEnd
+from ..paper.algorithm import BehaviourEnd, BehaviourHook
 
 __all__ = ["CaptureCheckRestarts", "RESTART_SEED_STRIDE", "RESTART_BELOW"]
 
@@ -25,7 +25,7 @@ RESTART_SEED_STRIDE = 100003
 RESTART_BELOW = 0.5
 
 
-class CaptureCheckRestarts:
+class CaptureCheckRestarts(BehaviourHook):
     """The hook: after each behaviour in ``checks`` (1-based, before the last of ``behaviours``),
     restart the learners that fail the check. ``counts`` (E,) says how often each was restarted."""
 
@@ -33,12 +33,14 @@ class CaptureCheckRestarts:
         self.checks, self.behaviours = tuple(checks), int(behaviours)
         self.counts: np.ndarray | None = None
 
+    def may_change_learners(self, index: int) -> bool:
+        return index + 1 in self.checks and index + 1 < self.behaviours
+
     def __call__(self, end: BehaviourEnd) -> None:
         if self.counts is None:
             self.counts = np.zeros(len(end.learners.seeds), dtype=np.int64)
-        behaviour = end.index + 1
-        if behaviour not in self.checks or behaviour >= self.behaviours:
-            return  # a restarted learner needs behaviours left
+        if not self.may_change_learners(end.index):
+            return  # not a check, or no behaviour left for a restarted learner
         failed = np.flatnonzero(end.metrics["capture_fraction"] < RESTART_BELOW)
         if failed.size:
             end.learners.restart(failed, [end.learners.seeds[row] + RESTART_SEED_STRIDE for row in failed])

@@ -3,14 +3,16 @@
 The loop of :func:`train` holds only the algorithm. What a method built on it adds during training
 (our restarts, a progress log) enters through ``hooks`` called at the end of every behaviour
 (:class:`BehaviourHook`); what it adds afterwards (our bias removal) works on the returned
-:class:`TrainingResult`. The registry of methods is :mod:`chaos_naf.ours.methods`.
+:class:`TrainingResult`. The registry of methods is :mod:`chaos_naf.ours.methods`. Where the greedy
+evaluations are computed is :class:`Evaluations`' business: here by default, or in a second process
+while the next behaviour trains (:class:`chaos_naf.runs.parallel.EvaluationProcess`).
 """
 from __future__ import annotations
 
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -26,7 +28,7 @@ from .task import Task, make_task
 from .validation import check_integer
 
 __all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
-           "BehaviourEnd", "BehaviourHook", "greedy_metrics", "value_extremes", "torch_threads_for"]
+           "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes", "torch_threads_for"]
 
 #: Per-behaviour records, each an array of shape (M, E).
 HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
@@ -275,10 +277,64 @@ class BehaviourEnd(NamedTuple):
     learners: Learners     #: the learners themselves (a hook may :meth:`~Learners.restart` some)
 
 
-class BehaviourHook(Protocol):
-    """Called by :func:`train` at the end of every behaviour, after its greedy evaluation."""
+class BehaviourHook:
+    """What :func:`train` calls at the end of every behaviour, after its greedy evaluation: a
+    subclass implements ``__call__(end)``; a plain function ``hook(end)`` serves as well.
 
-    def __call__(self, end: BehaviourEnd) -> None: ...
+    ``may_change_learners(index)`` says whether the hook may change the learners (restart some) at
+    the end of behaviour ``index`` (0-based). True by default, and for a plain function: ``train``
+    then starts behaviour ``index + 1`` only after the hook has seen behaviour ``index``. Where every
+    hook says False, the next behaviour may train while the evaluation is computed elsewhere
+    (:class:`Evaluations`), and the hook is called when that evaluation arrives: ``end.learners``
+    may then have trained further, while ``end.metrics`` and ``end.history[.., index]`` are those of
+    behaviour ``index``."""
+
+    def __call__(self, end: BehaviourEnd) -> None:
+        raise NotImplementedError
+
+    def may_change_learners(self, index: int) -> bool:
+        return True
+
+
+def _may_change_learners(hook, index: int) -> bool:
+    return hook.may_change_learners(index) if isinstance(hook, BehaviourHook) else True
+
+
+class Evaluations:
+    """The greedy evaluations of one :func:`train`: after each behaviour (``eval_starts`` starts per
+    learner, :meth:`Learners.greedy_metrics`) and the final one (``final_eval_starts`` starts and
+    the reference start). This class computes each at once, in this process, when it is submitted;
+    a subclass may compute them elsewhere, with the same numbers
+    (:class:`chaos_naf.runs.parallel.EvaluationProcess`).
+
+    * ``submit(index)``: evaluate the learners as they are now, at the end of behaviour ``index``;
+    * ``collect(through)``: the evaluations finished since the last call, oldest first, as pairs
+      ``(index, metrics)``; it waits until every one up to ``through`` has finished;
+    * ``final()``: the final evaluation, after every submitted one has finished;
+    * ``close()``: release what it holds (called once, also after an error).
+
+    Every evaluation draws its starts from the learners' ``eval`` streams, in this order."""
+
+    def __init__(self, learners: Learners):
+        self.learners = learners
+        self._finished: list = []
+
+    def submit(self, index: int) -> None:
+        learners = self.learners
+        self._finished.append((index, learners.greedy_metrics(learners.config.eval_starts,
+                                                              [s.eval for s in learners.streams])))
+
+    def collect(self, through: int) -> list:
+        finished, self._finished = self._finished, []
+        return finished
+
+    def final(self) -> dict:
+        learners = self.learners
+        return learners.greedy_metrics(learners.config.final_eval_starts, [s.eval for s in learners.streams],
+                                       with_paper_start=True)
+
+    def close(self) -> None:
+        pass
 
 
 @contextmanager
@@ -296,7 +352,8 @@ def torch_threads_for(config: AlgorithmConfig):
 
 def train(config: AlgorithmConfig | None = None, seeds: Sequence[int] = (0,), *, task: Task | None = None,
           progress: bool = True, initial_params: Sequence[torch.Tensor] | None = None,
-          hooks: Sequence[BehaviourHook] = ()) -> TrainingResult:
+          hooks: Sequence[BehaviourHook] = (),
+          evaluations: Callable[[Learners], Evaluations] = Evaluations) -> TrainingResult:
     """Algorithm 1 for ``len(seeds)`` independent learners stepped together.
 
     Each learner has its own network, target network, optimiser state, replay buffer, exploration
@@ -313,6 +370,9 @@ def train(config: AlgorithmConfig | None = None, seeds: Sequence[int] = (0,), *,
     row i, copied into both the network and the target network before the first behaviour. The
     optimiser state, the replay buffers and the random streams start fresh.
 
+    ``evaluations`` makes the :class:`Evaluations` of the run from its learners: the default
+    computes each evaluation here, right after its behaviour; any other gives the same result.
+
     This is the paper's method only; ``chaos_naf.train`` runs the method named by ``config.method``.
     """
     config = AlgorithmConfig() if config is None else config
@@ -324,11 +384,12 @@ def train(config: AlgorithmConfig | None = None, seeds: Sequence[int] = (0,), *,
         raise ValueError(f"seeds must be distinct; got {seeds}")
     with torch_threads_for(config):
         task = task if task is not None else make_task(config)             # line 4
-        return _train_ensemble(config, streams, task, progress, initial_params, hooks)
+        return _train_ensemble(config, streams, task, progress, initial_params, hooks, evaluations)
 
 
 def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], task: Task, progress: bool,
-                    initial_params: Sequence[torch.Tensor] | None, hooks: Sequence[BehaviourHook]) -> TrainingResult:
+                    initial_params: Sequence[torch.Tensor] | None, hooks: Sequence[BehaviourHook],
+                    evaluations: Callable[[Learners], Evaluations]) -> TrainingResult:
     started = time.perf_counter()
     seeds = [s.seed for s in streams]
     learners = Learners(config, task, streams)                              # lines 1–3
@@ -337,12 +398,8 @@ def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], 
         learners.target = learners.network.clone_params()     # line 3 for the warm start
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
     bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
-    for episode in bar:                                                     # line 5
-        reward_sum, stored, loss = learners.behaviour()
-        history["training_reward"][episode] = np.where(stored > 0, reward_sum / np.maximum(stored, 1), np.nan)
-        history["training_transitions"][episode] = stored
-        history["td_loss"][episode] = loss
-        metrics = learners.greedy_metrics(config.eval_starts, [s.eval for s in learners.streams])
+
+    def evaluated(episode: int, metrics: dict) -> None:
         history["learning_curve"][episode] = metrics["mean_reward"]
         for key in ("capture_fraction", "final_distance_to_estimate", "final_distance_to_true_fixed_point",
                     "steady_abs_u", "max_value", "max_P"):
@@ -354,7 +411,23 @@ def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], 
             rewards = metrics["mean_reward"][np.isfinite(metrics["mean_reward"])]
             bar.set_postfix(capture=f"{np.mean(metrics['capture_fraction']):.2f}",
                             reward=f"{rewards.mean():.4f}" if rewards.size else "n/a")
-    final = learners.greedy_metrics(config.final_eval_starts, [s.eval for s in learners.streams],
-                                    with_paper_start=True)
+
+    evaluation = evaluations(learners)
+    try:
+        for episode in bar:                                                 # line 5
+            reward_sum, stored, loss = learners.behaviour()
+            history["training_reward"][episode] = np.where(stored > 0, reward_sum / np.maximum(stored, 1), np.nan)
+            history["training_transitions"][episode] = stored
+            history["td_loss"][episode] = loss
+            evaluation.submit(episode)
+            # the next behaviour may start before this evaluation is done unless a hook may act on it
+            acts = any(_may_change_learners(hook, episode) for hook in hooks)
+            for index, metrics in evaluation.collect(episode if acts else episode - 1):
+                evaluated(index, metrics)
+        for index, metrics in evaluation.collect(config.behaviours - 1):
+            evaluated(index, metrics)
+        final = evaluation.final()
+    finally:
+        evaluation.close()
     return TrainingResult(config, seeds, task, learners.network, history, final, time.perf_counter() - started,
                           trained_seeds=list(learners.seeds))

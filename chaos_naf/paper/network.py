@@ -219,6 +219,15 @@ class NAFEnsemble:
         """Learner i's weights, each of shape (1, in, out), detached and on the CPU."""
         return [p.detach()[i:i + 1].cpu().clone() for p in self.params]
 
+    def of_learners(self, rows: Sequence[int]) -> "NAFEnsemble":
+        """A new ensemble of copies of the learners ``rows`` (learner ``rows[j]`` in row j), which
+        computes the same numbers for each of them (every learner's product is a matrix of its own)."""
+        rows = [int(r) for r in rows]
+        copy = NAFEnsemble([np.random.default_rng(0) for _ in rows], self.state_dim, self.input_dim, self.hidden,
+                           self.mu_scale, self.device)                   # drawn, then replaced
+        copy.load_learner_params([p.detach()[rows] for p in self.params])
+        return copy
+
     def reinitialise(self, rows: Sequence[int], generators: Sequence[np.random.Generator]) -> None:
         """Draw fresh starting weights for the learners ``rows``, learner ``rows[j]`` from
         ``generators[j]``, exactly as a new ensemble of those generators would start."""

@@ -1,16 +1,25 @@
-"""Training on several cores: the learners split into chunks, one process per chunk.
+"""Training on several cores: the greedy evaluations in a second process, and the learners split
+into chunks.
 
-Learners are independent (each has its own streams, network, buffer and plant state, and the
-lock-step arithmetic of one learner does not depend on the others: ``tests`` check a learner alone
-against the same learner in an ensemble), so a run of E learners split into W chunks gives
-bitwise the result of the run in one process. The region is estimated once, before the split.
+Two exact ways to use more than one core, both bitwise the result of one process:
 
-A worker sends its chunk as flat arrays (:mod:`chaos_naf.runs.result_arrays`).
+* **the evaluation beside the training** (:class:`EvaluationProcess`): the greedy evaluation after
+  a behaviour needs only a copy of the weights, so a second process computes it while the next
+  behaviour trains. It pays on two cores because most of a step's cost is fixed (Python and numpy
+  calls), not per learner: 100 learners in one process cost little more than 50;
+* **chunks of learners**, one training process each: learners are independent (each has its own
+  streams, network, buffer and plant state, and the lock-step arithmetic of one learner does not
+  depend on the others: ``tests`` check a learner alone against the same learner in an ensemble).
+
+:func:`train_in_parallel` uses both: ``workers // 2`` chunks, each training beside its evaluation
+process. The region is estimated once, before the split. A chunk sends its result as flat arrays
+(:mod:`chaos_naf.runs.result_arrays`).
 """
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import time
 from typing import Sequence
 
@@ -18,12 +27,12 @@ import numpy as np
 import torch
 
 from ..ours.methods import Config, train
-from ..paper.algorithm import TrainingResult
+from ..paper.algorithm import Evaluations, Learners, TrainingResult, greedy_metrics, value_extremes
 from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays
 
-__all__ = ["train_in_parallel", "default_workers"]
+__all__ = ["train_in_parallel", "default_workers", "EvaluationProcess"]
 
 
 def default_workers() -> int:
@@ -34,31 +43,162 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+class EvaluationProcess(Evaluations):
+    """The greedy evaluations of one training, computed in a child process forked with the learners,
+    while this process trains the next behaviour.
+
+    At each ``submit`` the child receives a copy of the weights, and the streams of learners that a
+    hook restarted since the last one (the child owns the ``eval`` streams, as this process would:
+    it draws from them in the same order). It runs the same code on the same weights, so it gives
+    the numbers of :class:`~chaos_naf.paper.algorithm.Evaluations`. An error in the child is raised
+    here, at the next ``submit``, ``collect`` or ``final``; the child exits when this process closes
+    the connection (``close``, or its own end)."""
+
+    def __init__(self, learners: Learners):
+        super().__init__(learners)
+        self._known = list(learners.streams)     # the streams the child holds
+        self._waiting: list[int] = []            # submitted, not yet received
+        parent, child = multiprocessing.Pipe()
+        pid = os.fork()
+        if pid == 0:                                                     # the child
+            parent.close()
+            code = 1
+            try:
+                _serve(learners, child)
+                code = 0
+            finally:
+                os._exit(code)
+        child.close()
+        self._pid, self._connection = pid, parent
+
+    def _send(self, kind: str, index: int) -> None:
+        learners = self.learners
+        restarted = {row: stream for row, (stream, known) in enumerate(zip(learners.streams, self._known))
+                     if stream is not known}
+        self._known = list(learners.streams)
+        weights = [p.detach().cpu().numpy().copy() for p in learners.network.params]
+        self._connection.send((kind, index, weights, restarted))
+
+    def _answer(self) -> tuple[str, int, object]:
+        try:
+            status, index, payload = self._connection.recv()
+        except EOFError:
+            raise RuntimeError("the evaluation process ended without an answer") from None
+        if status == "error":
+            self._waiting.clear()      # the child has stopped
+            raise payload
+        return status, index, payload
+
+    def _receive(self) -> tuple[int, dict]:
+        _, index, payload = self._answer()
+        self._waiting.remove(index)
+        return index, payload
+
+    def submit(self, index: int) -> None:
+        # The child reads the next weights only after it has answered: take its answer first
+        # (no deadlock when both sides send more than a pipe holds).
+        while self._waiting:
+            self._finished.append(self._receive())
+        self._send("evaluate", index)
+        self._waiting.append(index)
+
+    def collect(self, through: int) -> list:
+        while self._waiting and (self._waiting[0] <= through or self._connection.poll()):
+            self._finished.append(self._receive())
+        return super().collect(through)
+
+    def final(self) -> dict:
+        # The final evaluation is the longest (final_eval_starts starts per learner): both
+        # processes compute it, each for half of the learners (the child sends the eval streams of
+        # this process's half first), unless the plant steps its rows together.
+        while self._waiting:
+            self._finished.append(self._receive())
+        learners = self.learners
+        half = len(learners.streams) // 2 if learners.task.system.rows_independent else 0
+        self._send("final", half)
+        self._waiting.append(half)
+        for row, eval_stream in self._answer()[2].items():
+            learners.streams[row].eval = eval_stream
+        parts = [_final_of_rows(learners, range(half))] if half else []
+        parts.append(self._receive()[1])
+        metrics = {key: np.concatenate([np.asarray(part[key]) for part in parts]) for key in parts[0]}
+        metrics.update(value_extremes(learners.network, learners.task.region, learners.config.eval_grid))
+        return metrics
+
+    def close(self) -> None:
+        if self._waiting:       # closed early (an error here): the child's work is not wanted
+            os.kill(self._pid, signal.SIGKILL)
+        self._connection.close()
+        try:
+            os.waitpid(self._pid, 0)
+        except ChildProcessError:
+            pass
+
+
+def _serve(learners: Learners, connection) -> None:
+    """The child of :class:`EvaluationProcess`: evaluate what arrives until the final one or the end."""
+    in_process = Evaluations(learners)
+    while True:
+        try:
+            kind, index, weights, restarted = connection.recv()
+        except EOFError:
+            return
+        for row, stream in restarted.items():
+            learners.streams[row] = stream
+        learners.network.load_learner_params([torch.from_numpy(w) for w in weights])
+        try:
+            if kind == "final":      # index: the learners from which on the child evaluates
+                connection.send(("streams", index, {row: learners.streams[row].eval for row in range(index)}))
+                answer = _final_of_rows(learners, range(index, len(learners.streams)))
+            else:
+                in_process.submit(index)
+                answer = in_process.collect(index)[0][1]
+        except Exception as error:   # noqa: BLE001 - raised again in the training process
+            connection.send(("error", index, error))
+            return
+        connection.send(("ok", index, answer))
+        if kind == "final":
+            return
+
+
+def _final_of_rows(learners: Learners, rows) -> dict:
+    """The closed-loop part of the final evaluation (:meth:`Evaluations.final` less the value
+    extremes) for the learners ``rows`` alone: for each of them the numbers of all learners'."""
+    rows = list(rows)
+    act = learners.network.of_learners(rows).act
+    return greedy_metrics(learners.config, learners.task, act, [learners.streams[row].eval for row in rows],
+                          learners.config.final_eval_starts, with_reference_start=True)
+
+
 def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dict:
     torch.set_num_threads(1)
-    return result_to_arrays(train(config, seeds, task=task, progress=progress))
+    return result_to_arrays(train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess))
 
 
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
-    """:func:`chaos_naf.train` with the learners split over ``workers`` processes (default: the
-    cores available; 1 runs in this process; always 1 for a plant whose rows are not independent,
-    ``ControlledMap.rows_independent``). Bitwise the result of one process; ``wall_time_s``
-    is the wall time of the whole run. With ``progress``, the first worker shows its bar."""
+    """:func:`chaos_naf.train` on ``workers`` processes (default: the cores available; 1 runs in this
+    process): ``workers // 2`` chunks of learners, each training beside the process that computes
+    its greedy evaluations (:class:`EvaluationProcess`). A plant whose rows are not independent (``ControlledMap.rows_independent``) is never split into chunks.
+    Bitwise the result of one process; ``wall_time_s`` is the wall time of the whole run. With
+    ``progress``, the first chunk shows its bar."""
     seeds = check_seeds(seeds)
     workers = default_workers() if workers is None else check_integer("workers", workers, 1)
-    workers = min(workers, len(seeds))
-    if task is not None and not task.system.rows_independent:
-        workers = 1     # its learners step together (ControlledMap.rows_independent): not split
     if workers <= 1:
         return train(config, seeds, task=task, progress=progress)
     started = time.perf_counter()
     task = task if task is not None else make_task(config)          # the region once, for every chunk
-    chunks = [list(map(int, chunk)) for chunk in np.array_split(np.array(seeds), workers)]
-    context = multiprocessing.get_context("fork")
-    with context.Pool(workers) as pool:
-        parts = pool.starmap(_train_chunk, [(config, chunk, task, progress and i == 0) for i, chunk in enumerate(chunks)])
-    arrays = merge_arrays(parts)
-    result = result_from_arrays(arrays, config, task)
+    chunks = max(1, min(workers // 2, len(seeds)))
+    if not task.system.rows_independent:
+        chunks = 1      # its learners step together (ControlledMap.rows_independent): not split
+    if chunks == 1:
+        result = train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess)
+    else:
+        parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
+        context = multiprocessing.get_context("fork")
+        with context.Pool(chunks) as pool:
+            arrays = pool.starmap(_train_chunk, [(config, part, task, progress and i == 0)
+                                                 for i, part in enumerate(parts)])
+        result = result_from_arrays(merge_arrays(arrays), config, task)
     result.wall_time_s = time.perf_counter() - started
     return result

@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..paper.algorithm import BehaviourEnd
+from ..paper.algorithm import BehaviourEnd, BehaviourHook
 
 __all__ = ["CsvProgressLog", "COLUMNS", "read_progress"]
 
@@ -54,10 +54,11 @@ def _number(value) -> str:
     return repr(value) if np.isfinite(value) else ("nan" if np.isnan(value) else repr(value))
 
 
-class CsvProgressLog:
+class CsvProgressLog(BehaviourHook):
     """Write the header to ``path`` now (replacing what was there), then append E rows after each
     behaviour. ``seeds``: the seeds the run starts with (lets a restart after behaviour 1 be seen);
-    ``fsync``: force each behaviour's rows to disk, not only to the operating system."""
+    ``fsync``: force each behaviour's rows to disk, not only to the operating system. It only
+    writes, so training need not wait for it (``may_change_learners`` is False)."""
 
     def __init__(self, path, seeds: Sequence[int] | None = None, *, fsync: bool = True):
         self.path = Path(path)
@@ -77,6 +78,9 @@ class CsvProgressLog:
             file.flush()
             if self.fsync:
                 os.fsync(file.fileno())
+
+    def may_change_learners(self, index: int) -> bool:
+        return False
 
     def __call__(self, end: BehaviourEnd) -> None:
         current = [int(s) for s in end.learners.seeds]
