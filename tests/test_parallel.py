@@ -59,6 +59,10 @@ def test_evaluations_beside_the_training_are_the_in_process_ones_with_restarts(t
     assert alone.restarts.sum() > 0
     np.testing.assert_array_equal(beside.restarts, alone.restarts)
     assert _same(beside, alone) and _same_weights(beside, alone)
+    # train_in_parallel splits this method's learners into chunks (its probes stay in the chunk)
+    split = train_in_parallel(config, seeds, workers=2, task=tiny_task)
+    np.testing.assert_array_equal(split.bias, alone.bias)
+    assert _same(split, alone) and _same_weights(split, alone)
 
 
 class Observer(BehaviourHook):

@@ -130,6 +130,10 @@ class Method:
     settings: Mapping
     run: Callable[..., TrainingResult]
     result_type: type
+    #: whether the method works on its learners after Algorithm 1, in the training process (probes,
+    #: re-evaluations): :func:`~chaos_naf.runs.parallel.train_in_parallel` then splits its learners
+    #: over every core rather than evaluating beside the training, which would leave that work to one
+    works_after_training: bool = False
 
 
 METHODS: dict[str, Method] = {
@@ -142,7 +146,7 @@ METHODS: dict[str, Method] = {
         "u = mu(s) - mu(s*).",
         {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2,
          "probe_precision": "float64", "probe_tolerance": 1e-13, "probe_refinements": 3, "self_check_distance": 1e-6},
-        train_bias_removal, BiasRemovalResult),
+        train_bias_removal, BiasRemovalResult, works_after_training=True),
 }
 
 #: Settings each method changes from the defaults (the paper's method changes nothing).

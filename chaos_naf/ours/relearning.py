@@ -111,8 +111,9 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
     return stages_from_arrays(relearn_arrays(plan, progress), plan.config.mu_scale)
 
 
-def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
-    """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads."""
+def relearn_arrays(plan: RelearningPlan, progress: bool = False, evaluations=None) -> dict:
+    """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads.
+    ``evaluations`` computes each stage's greedy evaluations (see :func:`~chaos_naf.ours.methods.train`)."""
     config, seeds, initial = plan.config, plan.seeds, plan.initial
     task = make_task(config)
     arrays: dict = {}
@@ -122,7 +123,8 @@ def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
         _store(arrays, 0, stage0, time.perf_counter() - started, task.region)
         for m in range(1, plan.behaviours + 1):
             started = time.perf_counter()
-            tuned = train(config.replace(behaviours=m), seeds, task=task, progress=progress, initial_params=initial)
+            tuned = train(config.replace(behaviours=m), seeds, task=task, progress=progress, initial_params=initial,
+                          evaluations=evaluations)
             _store(arrays, m, tuned, time.perf_counter() - started, task.region)
     return arrays
 

@@ -12,7 +12,8 @@ Two exact ways to use more than one core, both bitwise the result of one process
   depend on the others: ``tests`` check a learner alone against the same learner in an ensemble).
 
 :func:`train_in_parallel` uses both: ``workers // 2`` chunks, each training beside its evaluation
-process. The region is estimated once, before the split. A chunk sends its result as flat arrays
+process (or ``workers`` chunks for a method with long work after training, which stays in the
+chunk's process). The region is estimated once, before the split. A chunk sends its result as flat arrays
 (:mod:`chaos_naf.runs.result_arrays`).
 """
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..ours.methods import Config, train
+from ..ours.methods import METHODS, Config, train
 from ..paper.algorithm import Evaluations, Learners, TrainingResult, greedy_metrics, value_extremes
 from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
@@ -170,34 +171,39 @@ def _final_of_rows(learners: Learners, rows) -> dict:
                           learners.config.final_eval_starts, with_reference_start=True)
 
 
-def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dict:
+def _train_chunk(config: Config, seeds: list, task: Task, progress: bool, beside: bool) -> dict:
     torch.set_num_threads(1)
-    return result_to_arrays(train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess))
+    return result_to_arrays(train(config, seeds, task=task, progress=progress,
+                                  evaluations=EvaluationProcess if beside else None))
 
 
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
     """:func:`chaos_naf.train` on ``workers`` processes (default: the cores available; 1 runs in this
     process): ``workers // 2`` chunks of learners, each training beside the process that computes
-    its greedy evaluations (:class:`EvaluationProcess`). A plant whose rows are not independent (``ControlledMap.rows_independent``) is never split into chunks.
-    Bitwise the result of one process; ``wall_time_s`` is the wall time of the whole run. With
-    ``progress``, the first chunk shows its bar."""
+    its greedy evaluations (:class:`EvaluationProcess`), or, for a method that works on its
+    learners after training (``Method.works_after_training``: the bias removal's probes), ``workers``
+    chunks that each evaluate their own. A plant whose rows are not independent
+    (``ControlledMap.rows_independent``) is never split into chunks. Bitwise the result of one
+    process; ``wall_time_s`` is the wall time of the whole run. With ``progress``, the first chunk
+    shows its bar."""
     seeds = check_seeds(seeds)
     workers = default_workers() if workers is None else check_integer("workers", workers, 1)
     if workers <= 1:
         return train(config, seeds, task=task, progress=progress)
     started = time.perf_counter()
     task = task if task is not None else make_task(config)          # the region once, for every chunk
-    chunks = max(1, min(workers // 2, len(seeds)))
+    beside = not METHODS[config.method].works_after_training
+    chunks = max(1, min(workers // 2 if beside else workers, len(seeds)))
     if not task.system.rows_independent:
-        chunks = 1      # its learners step together (ControlledMap.rows_independent): not split
+        chunks, beside = 1, True    # its learners step together (ControlledMap.rows_independent): not split
     if chunks == 1:
-        result = train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess)
+        result = train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess if beside else None)
     else:
         parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
         context = multiprocessing.get_context("fork")
         with context.Pool(chunks) as pool:
-            arrays = pool.starmap(_train_chunk, [(config, part, task, progress and i == 0)
+            arrays = pool.starmap(_train_chunk, [(config, part, task, progress and i == 0, beside)
                                                  for i, part in enumerate(parts)])
         result = result_from_arrays(merge_arrays(arrays), config, task)
     result.wall_time_s = time.perf_counter() - started
