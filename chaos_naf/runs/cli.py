@@ -379,6 +379,7 @@ def _cmd_train(args) -> int:
     config, task = build()
 
     from ..ours.methods import train
+    from .parallel import EvaluationProcess, default_workers
 
     # DIR appears only when the run is done (write_run): the progress CSV lives beside it meanwhile
     absolute = out.resolve()
@@ -390,7 +391,10 @@ def _cmd_train(args) -> int:
         raise CliError(f"cannot write the progress log {str(progress_path)!r}: {error}") from None
     print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} behaviours; "
           f"progress: {os.path.relpath(progress_path)}", flush=True)
-    result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log])  # torch on one CPU thread
+    # torch on one CPU thread; on more than one core, the greedy evaluations beside the training (the
+    # same numbers; the progress log then follows one behaviour behind)
+    result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log],
+                   evaluations=EvaluationProcess if default_workers() > 1 else None)
     summary = write_run(result, out, overwrite=args.overwrite)
     try:
         os.replace(progress_path, absolute / "progress.csv")

@@ -3,7 +3,9 @@
 :class:`CsvProgressLog` is a :class:`~chaos_naf.paper.algorithm.BehaviourHook`: pass it to
 ``chaos_naf.train(config, seeds, hooks=[CsvProgressLog(path, seeds)])`` (``chaos-naf train`` does)
 and the file gains E rows after every behaviour's greedy evaluation, flushed to disk at once, so
-``tail -f`` or a notebook shows a long run's learning while it runs. Columns:
+``tail -f`` or a notebook shows a long run's learning while it runs (with the evaluations beside
+the training, as ``chaos-naf train`` runs them on more than one core, a behaviour's rows arrive
+with its evaluation, while the next behaviour trains). Columns:
 
 =====================  ===========================================================================
 ``stage``              0 for the training; k for the k-th retraining round of ``bias-removal``
