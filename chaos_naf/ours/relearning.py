@@ -131,9 +131,8 @@ def relearn_arrays(plan: RelearningPlan, progress: bool = False, evaluations=Non
 
 def _untrained_stage(config, seeds, task, initial, progress) -> TrainingResult:
     """Stage 0: the trained weights on the new task; for bias-removal, re-probed on the new plant."""
-    network = NAFEnsemble([np.random.default_rng(0) for _ in seeds], task.system.state_dim, task.system.input_dim,
-                          config.hidden, config.mu_scale, config.device)
-    network.load_learner_params(initial)
+    network = NAFEnsemble.from_params(initial, task.system.state_dim, task.system.input_dim, config.hidden,
+                                      config.mu_scale, config.device)
     kind = BiasRemovalResult if config.method == "bias-removal" else TrainingResult
     stage = kind(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
     if config.method == "bias-removal":

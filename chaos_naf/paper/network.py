@@ -219,14 +219,23 @@ class NAFEnsemble:
         """Learner i's weights, each of shape (1, in, out), detached and on the CPU."""
         return [p.detach()[i:i + 1].cpu().clone() for p in self.params]
 
+    @classmethod
+    def from_params(cls, params: Sequence[torch.Tensor], state_dim: int, input_dim: int,
+                    hidden: Sequence[int] = (32, 32, 32), mu_scale: float = 2.0,
+                    device: str | torch.device = "cpu") -> "NAFEnsemble":
+        """An ensemble holding the weights ``params`` (stored or copied; in the order and shapes of
+        :attr:`params`, learner i in row i)."""
+        network = cls([np.random.default_rng(0) for _ in range(len(params[0]))], state_dim, input_dim, hidden,
+                      mu_scale, device)                                  # drawn, then replaced
+        network.load_learner_params(params)
+        return network
+
     def of_learners(self, rows: Sequence[int]) -> "NAFEnsemble":
         """A new ensemble of copies of the learners ``rows`` (learner ``rows[j]`` in row j), which
         computes the same numbers for each of them (every learner's product is a matrix of its own)."""
         rows = [int(r) for r in rows]
-        copy = NAFEnsemble([np.random.default_rng(0) for _ in rows], self.state_dim, self.input_dim, self.hidden,
-                           self.mu_scale, self.device)                   # drawn, then replaced
-        copy.load_learner_params([p.detach()[rows] for p in self.params])
-        return copy
+        return NAFEnsemble.from_params([p.detach()[rows] for p in self.params], self.state_dim, self.input_dim,
+                                       self.hidden, self.mu_scale, self.device)
 
     def reinitialise(self, rows: Sequence[int], generators: Sequence[np.random.Generator]) -> None:
         """Draw fresh starting weights for the learners ``rows``, learner ``rows[j]`` from

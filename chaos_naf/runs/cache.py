@@ -52,7 +52,7 @@ from ..paper.region import BoxRegion
 from ..paper.systems import ControlledMap
 from ..paper.task import make_task
 from ..paper.validation import check_seeds
-from .parallel import EvaluationProcess, default_workers, train_in_parallel
+from .parallel import evaluations_on_cores, train_in_parallel
 from .result_arrays import check_result_arrays, result_from_arrays, result_to_arrays
 
 __all__ = ["TRAINING_SOURCES", "CACHE_LOG", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
@@ -525,7 +525,7 @@ def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviou
                 except Exception as error:   # noqa: BLE001 - any damage means: compute it again
                     _warn(f"cached_relearn: the cache entry {str(path)!r} is damaged ({_reason(error)}); "
                           f"computing it again")
-    arrays = relearn_arrays(plan, progress, evaluations=EvaluationProcess if default_workers() > 1 else None)
+    arrays = relearn_arrays(plan, progress, evaluations=evaluations_on_cores())
     CACHE_LOG.append(("relearn", False))
     if path is not None:
         stored = dict(arrays)

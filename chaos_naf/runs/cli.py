@@ -379,7 +379,7 @@ def _cmd_train(args) -> int:
     config, task = build()
 
     from ..ours.methods import train
-    from .parallel import EvaluationProcess, default_workers
+    from .parallel import evaluations_on_cores
 
     # DIR appears only when the run is done (write_run): the progress CSV lives beside it meanwhile
     absolute = out.resolve()
@@ -394,7 +394,7 @@ def _cmd_train(args) -> int:
     # torch on one CPU thread; on more than one core, the greedy evaluations beside the training (the
     # same numbers; the progress log then follows one behaviour behind)
     result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log],
-                   evaluations=EvaluationProcess if default_workers() > 1 else None)
+                   evaluations=evaluations_on_cores())
     summary = write_run(result, out, overwrite=args.overwrite)
     try:
         os.replace(progress_path, absolute / "progress.csv")

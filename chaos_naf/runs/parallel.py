@@ -13,8 +13,8 @@ Two exact ways to use more than one core, both bitwise the result of one process
 
 :func:`train_in_parallel` uses both: ``workers // 2`` chunks, each training beside its evaluation
 process (or ``workers`` chunks for a method with long work after training, which stays in the
-chunk's process). The region is estimated once, before the split. A chunk sends its result as flat arrays
-(:mod:`chaos_naf.runs.result_arrays`).
+chunk's process). The region is estimated once, before the split. A chunk sends its result as
+flat arrays (:mod:`chaos_naf.runs.result_arrays`).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays
 
-__all__ = ["train_in_parallel", "default_workers", "EvaluationProcess"]
+__all__ = ["train_in_parallel", "default_workers", "EvaluationProcess", "evaluations_on_cores"]
 
 
 def default_workers() -> int:
@@ -42,6 +42,12 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def evaluations_on_cores():
+    """How a training in this process best computes its greedy evaluations: :class:`EvaluationProcess`
+    where this process may use more than one core, else None (in this process, as it trains)."""
+    return EvaluationProcess if default_workers() > 1 else None
 
 
 class EvaluationProcess(Evaluations):

@@ -98,9 +98,8 @@ def result_from_arrays(arrays: dict, config: Config, task: Task) -> TrainingResu
     meta = json.loads(str(arrays["meta"]))
     n_params = sum(1 for k in arrays if k.startswith("param/"))
     params = [torch.from_numpy(np.array(arrays[f"param/{i}"])) for i in range(n_params)]
-    network = NAFEnsemble([np.random.default_rng(0) for _ in meta["seeds"]], task.system.state_dim,
-                          task.system.input_dim, config.hidden, config.mu_scale, config.device)
-    network.load_learner_params(params)
+    network = NAFEnsemble.from_params(params, task.system.state_dim, task.system.input_dim, config.hidden,
+                                      config.mu_scale, config.device)
     history = {k.split("/", 1)[1]: np.asarray(v) for k, v in arrays.items() if k.startswith("history/")}
     final = {k.split("/", 1)[1]: np.asarray(v) for k, v in arrays.items() if k.startswith("final/")}
     optional = {name: np.asarray(arrays[name]) for name in ["bias", *extra_fields(kind)] if name in arrays}
