@@ -176,7 +176,10 @@ def test_methods_listed():
     assert METHODS["paper"].settings == {} and METHODS["paper"].result_type is TrainingResult
     from chaos_naf.paper.algorithm import train as algorithm_1
 
-    assert METHODS["paper"].run is algorithm_1
+    assert METHODS["paper"].stage is algorithm_1 and METHODS["paper"].finish is None
+    from chaos_naf.ours.bias_removal import finish_training, first_stage
+
+    assert METHODS["bias-removal"].stage is first_stage and METHODS["bias-removal"].finish is finish_training
 
 
 def test_for_method_applies_overrides_after_the_settings():

@@ -59,9 +59,24 @@ def test_evaluations_beside_the_training_are_the_in_process_ones_with_restarts(t
     assert alone.restarts.sum() > 0
     np.testing.assert_array_equal(beside.restarts, alone.restarts)
     assert _same(beside, alone) and _same_weights(beside, alone)
-    # train_in_parallel splits this method's learners into chunks (its probes stay in the chunk)
+    # train_in_parallel: the training beside its evaluations, then the probes in two chunks
     split = train_in_parallel(config, seeds, workers=2, task=tiny_task)
     np.testing.assert_array_equal(split.bias, alone.bias)
+    assert _same(split, alone) and _same_weights(split, alone)
+
+
+@pytest.mark.parametrize("workers", [2, 4])      # trained beside, finished in 2 chunks; 2 and 4 chunks
+def test_the_work_after_training_in_chunks_is_the_one_process_run_with_retraining(tiny_task, workers):
+    config = Config.for_method("bias-removal", **TINY, behaviours=2, restart_checks=(), retrain_attempts=1,
+                               probe_steps=300, self_check_runs=2)
+    seeds = [0, 1, 2, 3, 5]
+    alone = train(config, seeds, task=tiny_task, progress=False)
+    assert alone.attempts.max() == 2          # some learner was trained again
+    split = train_in_parallel(config, seeds, workers=workers, task=tiny_task)
+    for name in ("bias", "fixed_point_estimates", "self_check_passed", "attempts", "first_attempt_capture",
+                 "first_attempt_policy_capture", "fixed_point_noise", "certified_distance"):
+        np.testing.assert_array_equal(getattr(split, name), getattr(alone, name))
+    assert split.trained_seeds == alone.trained_seeds
     assert _same(split, alone) and _same_weights(split, alone)
 
 

@@ -8,7 +8,7 @@ import pytest
 from chaos_naf import Config, train
 from chaos_naf.ours.bank import ControllerBank
 from chaos_naf.ours.baselines import DelayedFeedbackController, OGYController, dlqr_gain, linearize
-from chaos_naf.ours.relearning import relearn
+from chaos_naf.ours.relearning import relearn, relearn_arrays, relearning_plan
 from chaos_naf.ours.robustness import NoisyObservation, SaturatedInput, drifted_map, perturbed_closed_loop
 from chaos_naf.paper.controller import Controller
 from chaos_naf.paper.evaluation import ControlLaw, SelectableControlLaw, closed_loop
@@ -229,6 +229,23 @@ def test_relearn_stages_cache_and_stage_zero(tiny_runs, tmp_path):
         np.testing.assert_allclose(stage0.policy(s) + stage0.bias, trained.policy(s) + trained.bias, atol=1e-6)
         assert (stages[1].fixed_point_estimates is not None) == (method == "bias-removal")
     assert len(list(tmp_path.glob("relearn-*.npz"))) == 2
+
+
+def test_each_relearning_stage_is_its_own_run_of_m_behaviours(tiny_runs):
+    # The stages are snapshots of one continuing run; the oracle is the definition: the method run
+    # for m behaviours from the trained weights (restarts and retraining off), bitwise.
+    for method, result in tiny_runs.items():
+        plan = relearning_plan(result, [2, 0], drifted_map(result.task.system, 0.05, 0.05), 2, seed_offset=1000)
+        arrays = relearn_arrays(plan)
+        for m in (1, 2):
+            own = train(plan.config.replace(behaviours=m), plan.seeds, initial_params=plan.initial, progress=False)
+            for k, p in enumerate(own.network.params):
+                np.testing.assert_array_equal(arrays[f"{m}/param/{k}"], p.detach().numpy())
+            for name in ("bias", "fixed_point_estimates", "self_check_passed"):
+                assert (f"{m}/{name}" in arrays) == (getattr(own, name, None) is not None)
+                if f"{m}/{name}" in arrays:
+                    np.testing.assert_array_equal(arrays[f"{m}/{name}"], np.asarray(getattr(own, name)))
+        assert ("2/bias" in arrays) == (method == "bias-removal")
 
 
 def test_relearn_rejects_bad_arguments(tiny_runs):

@@ -30,16 +30,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..paper.algorithm import (Evaluations, LearnerStreams, TrainingResult, greedy_metrics, torch_threads_for, train,
-                               value_extremes)
+from ..paper.algorithm import Evaluations, LearnerStreams, TrainingResult, greedy_metrics, train, value_extremes
 from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
-from ..paper.task import make_task
 from .restarts import CaptureCheckRestarts
 
 __all__ = ["ProbeResult", "CurveFit", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
            "fit_forced_equilibria", "certified_distance", "FixedPointProbe", "closed_loop_fixed_point",
-           "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE", "BiasRemovalResult",
-           "biased_act", "train_bias_removal"]
+           "find_bias", "remove_bias", "self_check", "retrain_failures", "RETRAIN_SEED_STRIDE", "BiasRemovalResult",
+           "biased_act", "first_stage", "finish_training"]
 
 #: A retrained learner's seed is ``seed + RETRAIN_SEED_STRIDE * attempt``.
 RETRAIN_SEED_STRIDE = 1_000_003
@@ -361,17 +359,22 @@ def closed_loop_fixed_point(task, network, config, progress: bool = False) -> Fi
     return FixedPointProbe(estimates, bias, noise, curvature, slope, np.stack(history, axis=1))
 
 
-def remove_bias(result, progress: bool = True) -> None:
+def find_bias(result, progress: bool = True) -> None:
     """Step 4 for every learner of a :class:`BiasRemovalResult`, in place: the fixed point from
     :func:`closed_loop_fixed_point`, then ``u = mu(s) - mu(s_hat*)``. Sets ``result.bias`` (E, m),
     ``result.fixed_point_estimates`` (E, n; NaN where the probes failed, in which case that
     learner's bias stays 0), with float64 probes also ``probe_estimates`` (E, stages, n),
-    ``fixed_point_noise``, ``curve_curvature`` and ``curve_slope``, and re-evaluates ``result.final``."""
+    ``fixed_point_noise``, ``curve_curvature`` and ``curve_slope``."""
     found = closed_loop_fixed_point(result.task, result.network, result.config, progress)
     result.bias, result.fixed_point_estimates = found.bias, found.estimates
     if result.config.probe_precision == "float64":
         result.probe_estimates = found.history
         result.fixed_point_noise, result.curve_curvature, result.curve_slope = found.noise, found.curvature, found.slope
+
+
+def remove_bias(result, progress: bool = True) -> None:
+    """:func:`find_bias`, then ``result.final`` re-evaluated for the bias-removed controller."""
+    find_bias(result, progress)
     result.final = _greedy_with_bias(result)
 
 
@@ -423,24 +426,24 @@ def self_check(result) -> np.ndarray:
     return held.all(axis=1)
 
 
-def train_bias_removal(config, seeds, *, task=None, progress: bool = True, initial_params=None,
-                       hooks=(), evaluations=Evaluations) -> BiasRemovalResult:
-    """The ``bias-removal`` method: Algorithm 1 with the method's settings and
-    :class:`~chaos_naf.ours.restarts.CaptureCheckRestarts`, then :func:`retrain_failures` (the probe,
-    the bias removal, the self-check and the retraining of learners that fail it)."""
-    with torch_threads_for(config):
-        task = task if task is not None else make_task(config)
-        result = _first_stage(config, seeds, task, progress, initial_params, hooks, evaluations)
-        retrain_failures(result, lambda retry_seeds: _first_stage(config, retry_seeds, task, progress, None, hooks,
-                                                                  evaluations), progress)
-    return result
-
-
-def _first_stage(config, seeds, task, progress, initial_params, hooks, evaluations) -> BiasRemovalResult:
+def first_stage(config, seeds, *, task=None, progress: bool = True, initial_params=None, hooks=(),
+                evaluations=Evaluations) -> BiasRemovalResult:
+    """The method's training: Algorithm 1 (:func:`~chaos_naf.paper.algorithm.train`, the same
+    keywords) with the method's settings and :class:`~chaos_naf.ours.restarts.CaptureCheckRestarts`."""
     restarts = CaptureCheckRestarts(config.restart_checks, config.behaviours)
     stage = train(config, seeds, task=task, progress=progress, initial_params=initial_params,
                   hooks=[restarts, *hooks], evaluations=evaluations)
     return BiasRemovalResult.from_stage(stage, restarts=restarts.counts)
+
+
+def finish_training(result: BiasRemovalResult, progress: bool = True, *, hooks=(), evaluations=Evaluations) -> None:
+    """The method's work after :func:`first_stage`, in place: :func:`retrain_failures` (the probe,
+    the bias removal, the self-check, and the retraining by :func:`first_stage` of the learners that
+    fail it, with ``hooks`` and ``evaluations``). Each learner's outcome is its own: the learners
+    may be finished in separate groups (:func:`chaos_naf.runs.parallel.train_in_parallel`)."""
+    config, task = result.config, result.task
+    retrain_failures(result, lambda seeds: first_stage(config, seeds, task=task, progress=progress, hooks=hooks,
+                                                        evaluations=evaluations), progress)
 
 
 def retrain_failures(result, train_again, progress: bool = True) -> None:

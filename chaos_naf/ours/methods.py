@@ -2,7 +2,8 @@
 name to what runs.
 
 * ``paper`` — Algorithm 1 as published (:func:`chaos_naf.paper.algorithm.train`);
-* ``bias-removal`` — ours (:func:`chaos_naf.ours.bias_removal.train_bias_removal`).
+* ``bias-removal`` — ours (:func:`chaos_naf.ours.bias_removal.first_stage`, then
+  :func:`~chaos_naf.ours.bias_removal.finish_training`).
 
 :class:`Config` is :class:`~chaos_naf.paper.config.AlgorithmConfig` (every setting of Algorithm 1,
 the paper's values as defaults) plus the method and the settings of our additions. :func:`train`
@@ -14,11 +15,11 @@ from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
 from ..paper import algorithm
-from ..paper.algorithm import Evaluations, TrainingResult
+from ..paper.algorithm import Evaluations, TrainingResult, torch_threads_for
 from ..paper.config import AlgorithmConfig, ConfigError, checked_init
-from ..paper.task import Task
+from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_number, check_seeds
-from .bias_removal import BiasRemovalResult, train_bias_removal
+from .bias_removal import BiasRemovalResult, finish_training, first_stage
 
 __all__ = ["Config", "Method", "METHODS", "METHOD_SETTINGS", "train"]
 
@@ -121,19 +122,31 @@ class Config(AlgorithmConfig):
 
 @dataclass(frozen=True)
 class Method:
-    """A training method: what it is, the settings it changes from the defaults, and what runs.
-
-    ``run(config, seeds, *, task, progress, initial_params, hooks, evaluations)`` returns a ``result_type``."""
+    """A training method: what it is, the settings it changes from the defaults, and what runs:
+    ``stage(config, seeds, *, task, progress, initial_params, hooks, evaluations)`` trains (the
+    keywords of :func:`~chaos_naf.paper.algorithm.train`) and returns a ``result_type``; ``finish``
+    (None: nothing) then works on the trained learners in place, ``finish(result, progress, *,
+    hooks, evaluations)`` (the bias removal's probes, self-check and retraining), each learner's
+    outcome its own, so that groups of learners may be finished apart
+    (:func:`~chaos_naf.runs.parallel.train_in_parallel`). :meth:`run` is the two in turn."""
 
     name: str
     description: str
     settings: Mapping
-    run: Callable[..., TrainingResult]
+    stage: Callable[..., TrainingResult]
     result_type: type
-    #: whether the method works on its learners after Algorithm 1, in the training process (probes,
-    #: re-evaluations): :func:`~chaos_naf.runs.parallel.train_in_parallel` then splits its learners
-    #: over every core rather than evaluating beside the training, which would leave that work to one
-    works_after_training: bool = False
+    finish: Callable[..., None] | None = None
+
+    def run(self, config, seeds, *, task: Task | None = None, progress: bool = True, initial_params=None, hooks=(),
+            evaluations=Evaluations) -> TrainingResult:
+        """The method: ``stage``, then ``finish``."""
+        with torch_threads_for(config):
+            task = task if task is not None else make_task(config)
+            result = self.stage(config, seeds, task=task, progress=progress, initial_params=initial_params,
+                                hooks=hooks, evaluations=evaluations)
+            if self.finish is not None:
+                self.finish(result, progress, hooks=hooks, evaluations=evaluations)
+        return result
 
 
 METHODS: dict[str, Method] = {
@@ -146,7 +159,7 @@ METHODS: dict[str, Method] = {
         "u = mu(s) - mu(s*).",
         {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2,
          "probe_precision": "float64", "probe_tolerance": 1e-13, "probe_refinements": 3, "self_check_distance": 1e-6},
-        train_bias_removal, BiasRemovalResult, works_after_training=True),
+        first_stage, BiasRemovalResult, finish_training),
 }
 
 #: Settings each method changes from the defaults (the paper's method changes nothing).

@@ -7,9 +7,11 @@ learner also re-runs its closed-loop probe and bias removal on the new plant at 
 fine-tuning, and :func:`relearn` measures that probe on its own (no learning) as stage 0.
 
 :func:`relearn` returns the controller of every selected learner after 0, 1, ..., M behaviours of
-fine-tuning. Stage m is a run of m behaviours from the trained weights with the same seeds, so
-its first m - 1 behaviours are exactly stage m - 1's: the stages are the snapshots of one
-continuing run (it costs M (M + 1) / 2 behaviours instead of M).
+fine-tuning. Stage m is what a run of m behaviours from the trained weights with the same seeds
+would end with; since nothing a behaviour draws depends on how many follow it, stage m is the
+state after behaviour m of one continuing run of M behaviours, which is how they are computed
+(M behaviours, not M (M + 1) / 2; ``tests`` check a stage against its own run of m behaviours).
+A stage keeps only its controllers, so no greedy evaluation is computed on the way.
 :func:`chaos_naf.runs.cache.cached_relearn` caches the stages in one ``.npz`` file.
 """
 from __future__ import annotations
@@ -21,16 +23,16 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from ..paper.algorithm import TrainingResult, torch_threads_for
+from ..paper.algorithm import Learners, LearnerStreams, TrainingResult, torch_threads_for
 from ..paper.controller import Controller
 from ..paper.network import NAFEnsemble
 from ..paper.region import BoxRegion
 from ..paper.systems import GumowskiMira
 from ..paper.task import make_task
 from ..paper.validation import check_integer
-from .bias_removal import BiasRemovalResult, remove_bias
-from .methods import train
+from .bias_removal import BiasRemovalResult, find_bias, self_check
 
 __all__ = ["RelearningStage", "RelearningPlan", "relearning_plan", "relearn", "relearn_arrays",
            "stages_from_arrays"]
@@ -111,32 +113,42 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
     return stages_from_arrays(relearn_arrays(plan, progress), plan.config.mu_scale)
 
 
-def relearn_arrays(plan: RelearningPlan, progress: bool = False, evaluations=None) -> dict:
-    """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads.
-    ``evaluations`` computes each stage's greedy evaluations (see :func:`~chaos_naf.ours.methods.train`)."""
+def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
+    """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads:
+    the learners of one run of Algorithm 1 (:class:`~chaos_naf.paper.algorithm.Learners`,
+    warm-started from the trained weights) after 0, 1, ..., ``plan.behaviours`` behaviours, each
+    passed through :func:`_finished_stage`."""
     config, seeds, initial = plan.config, plan.seeds, plan.initial
     task = make_task(config)
     arrays: dict = {}
-    with torch_threads_for(config):  # stage 0's probes run outside train()
+    with torch_threads_for(config):
         started = time.perf_counter()
-        stage0 = _untrained_stage(config, seeds, task, initial, progress)
-        _store(arrays, 0, stage0, time.perf_counter() - started, task.region)
-        for m in range(1, plan.behaviours + 1):
+        _store(arrays, 0, _finished_stage(config, seeds, task, initial, progress, checked=False),
+               time.perf_counter() - started, task.region)
+        learners = Learners(config, task, [LearnerStreams(seed) for seed in seeds])
+        learners.warm_start(initial)
+        for m in tqdm(range(1, plan.behaviours + 1), desc=f"re-learning {len(seeds)} learner(s)",
+                      disable=not progress):
             started = time.perf_counter()
-            tuned = train(config.replace(behaviours=m), seeds, task=task, progress=progress, initial_params=initial,
-                          evaluations=evaluations)
-            _store(arrays, m, tuned, time.perf_counter() - started, task.region)
+            learners.behaviour()
+            stage = _finished_stage(config, seeds, task, learners.network.params, progress, checked=True)
+            _store(arrays, m, stage, time.perf_counter() - started, task.region)
     return arrays
 
 
-def _untrained_stage(config, seeds, task, initial, progress) -> TrainingResult:
-    """Stage 0: the trained weights on the new task; for bias-removal, re-probed on the new plant."""
-    network = NAFEnsemble.from_params(initial, task.system.state_dim, task.system.input_dim, config.hidden,
+def _finished_stage(config, seeds, task, params, progress, checked: bool) -> TrainingResult:
+    """A stage's learners from their weights, as the method leaves them after training: for
+    bias-removal the probe and the bias removal re-run on the new plant (:func:`find_bias`, no
+    re-evaluation), and where ``checked`` its self-check (what a run of the method with neither
+    restarts nor retraining ends with; stage 0, no training, is not checked)."""
+    network = NAFEnsemble.from_params(params, task.system.state_dim, task.system.input_dim, config.hidden,
                                       config.mu_scale, config.device)
     kind = BiasRemovalResult if config.method == "bias-removal" else TrainingResult
     stage = kind(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
     if config.method == "bias-removal":
-        remove_bias(stage, progress)
+        find_bias(stage, progress)
+        if checked:
+            stage.self_check_passed = self_check(stage)
     return stage
 
 

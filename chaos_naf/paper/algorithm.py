@@ -158,6 +158,13 @@ class Learners:
         self.optimiser.reset(rows)
         self.buffers.clear(rows)
 
+    def warm_start(self, params: Sequence[torch.Tensor]) -> None:
+        """Start every learner from trained weights (learning that continues on a changed plant):
+        tensors in the order and shapes of :attr:`NAFEnsemble.params`, learner i in row i, copied
+        into the network and the target network (line 3). Optimiser, buffers and streams stay fresh."""
+        self.network.load_learner_params(params)  # checks count and shapes
+        self.target = self.network.clone_params()
+
     def _tensor(self, array: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(array, dtype=dtype, device=self.device)
 
@@ -394,8 +401,7 @@ def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], 
     seeds = [s.seed for s in streams]
     learners = Learners(config, task, streams)                              # lines 1–3
     if initial_params is not None:
-        learners.network.load_learner_params(initial_params)  # checks count and shapes
-        learners.target = learners.network.clone_params()     # line 3 for the warm start
+        learners.warm_start(initial_params)
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
     bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
 

@@ -52,7 +52,7 @@ from ..paper.region import BoxRegion
 from ..paper.systems import ControlledMap
 from ..paper.task import make_task
 from ..paper.validation import check_seeds
-from .parallel import evaluations_on_cores, train_in_parallel
+from .parallel import train_in_parallel
 from .result_arrays import check_result_arrays, result_from_arrays, result_to_arrays
 
 __all__ = ["TRAINING_SOURCES", "CACHE_LOG", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
@@ -499,9 +499,7 @@ def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviou
                    cache_dir: str | os.PathLike | None = "_cache", progress: bool = False) -> list[RelearningStage]:
     """:func:`chaos_naf.ours.relearning.relearn` through the cache: one ``.npz`` file per call, whose
     key covers the training key of the stages' config and seeds, the new plant and the starting
-    weights. A damaged entry is computed again (one :class:`CacheWarning`). With more than one core,
-    each stage's greedy evaluations run beside its training
-    (:class:`~chaos_naf.runs.parallel.EvaluationProcess`, the same numbers)."""
+    weights. A damaged entry is computed again (one :class:`CacheWarning`)."""
     plan = relearning_plan(result, rows, system, behaviours, seed_offset=seed_offset)
     path = key = None
     if cache_dir is not None:
@@ -525,7 +523,7 @@ def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviou
                 except Exception as error:   # noqa: BLE001 - any damage means: compute it again
                     _warn(f"cached_relearn: the cache entry {str(path)!r} is damaged ({_reason(error)}); "
                           f"computing it again")
-    arrays = relearn_arrays(plan, progress, evaluations=evaluations_on_cores())
+    arrays = relearn_arrays(plan, progress)
     CACHE_LOG.append(("relearn", False))
     if path is not None:
         stored = dict(arrays)

@@ -12,9 +12,9 @@ Two exact ways to use more than one core, both bitwise the result of one process
   depend on the others: ``tests`` check a learner alone against the same learner in an ensemble).
 
 :func:`train_in_parallel` uses both: ``workers // 2`` chunks, each training beside its evaluation
-process (or ``workers`` chunks for a method with long work after training, which stays in the
-chunk's process). The region is estimated once, before the split. A chunk sends its result as
-flat arrays (:mod:`chaos_naf.runs.result_arrays`).
+process, then, for a method with work after training (the bias removal's probes, in the training
+process), ``workers`` chunks of learners for that work. The region is estimated once, before the
+split. A chunk sends its result as flat arrays (:mod:`chaos_naf.runs.result_arrays`).
 """
 from __future__ import annotations
 
@@ -28,10 +28,11 @@ import numpy as np
 import torch
 
 from ..ours.methods import METHODS, Config, train
-from ..paper.algorithm import Evaluations, Learners, TrainingResult, greedy_metrics, value_extremes
+from ..paper.algorithm import (Evaluations, Learners, TrainingResult, greedy_metrics, torch_threads_for,
+                               value_extremes)
 from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
-from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays
+from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays, split_arrays
 
 __all__ = ["train_in_parallel", "default_workers", "EvaluationProcess", "evaluations_on_cores"]
 
@@ -186,10 +187,10 @@ def _train_chunk(config: Config, seeds: list, task: Task, progress: bool, beside
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
     """:func:`chaos_naf.train` on ``workers`` processes (default: the cores available; 1 runs in this
-    process): ``workers // 2`` chunks of learners, each training beside the process that computes
-    its greedy evaluations (:class:`EvaluationProcess`), or, for a method that works on its
-    learners after training (``Method.works_after_training``: the bias removal's probes), ``workers``
-    chunks that each evaluate their own. A plant whose rows are not independent
+    process): the method's training (``Method.stage``) in ``workers // 2`` chunks of learners, each
+    beside the process that computes its greedy evaluations (:class:`EvaluationProcess`); then the
+    method's work on the trained learners (``Method.finish``: the bias removal's probes, self-check
+    and retraining) in ``workers`` chunks. A plant whose rows are not independent
     (``ControlledMap.rows_independent``) is never split into chunks. Bitwise the result of one
     process; ``wall_time_s`` is the wall time of the whole run. With ``progress``, the first chunk
     shows its bar."""
@@ -199,18 +200,44 @@ def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | No
         return train(config, seeds, task=task, progress=progress)
     started = time.perf_counter()
     task = task if task is not None else make_task(config)          # the region once, for every chunk
-    beside = not METHODS[config.method].works_after_training
-    chunks = max(1, min(workers // 2 if beside else workers, len(seeds)))
-    if not task.system.rows_independent:
-        chunks, beside = 1, True    # its learners step together (ControlledMap.rows_independent): not split
-    if chunks == 1:
-        result = train(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess if beside else None)
-    else:
-        parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
-        context = multiprocessing.get_context("fork")
-        with context.Pool(chunks) as pool:
-            arrays = pool.starmap(_train_chunk, [(config, part, task, progress and i == 0, beside)
-                                                 for i, part in enumerate(parts)])
-        result = result_from_arrays(merge_arrays(arrays), config, task)
+    method = METHODS[config.method]
+    split = task.system.rows_independent    # else its learners step together: not split
+    chunks = max(1, min(workers // 2, len(seeds))) if split else 1
+    with torch_threads_for(config):
+        if chunks == 1:
+            result = method.stage(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess)
+        else:
+            parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
+            arrays = _in_processes(_train_chunk, [(config, part, task, progress and i == 0)
+                                                  for i, part in enumerate(parts)])
+            result = result_from_arrays(merge_arrays(arrays), config, task)
+        if method.finish is not None:
+            finishers = max(1, min(workers, len(seeds))) if split else 1
+            if finishers == 1:
+                method.finish(result, progress)
+            else:
+                parts = split_arrays(result_to_arrays(result), finishers)
+                arrays = _in_processes(_finish_chunk, [(config, part, task, progress and i == 0)
+                                                       for i, part in enumerate(parts)])
+                result = result_from_arrays(merge_arrays(arrays), config, task)
     result.wall_time_s = time.perf_counter() - started
     return result
+
+
+def _in_processes(function, arguments: list) -> list:
+    """``function(*a)`` for every ``a`` of ``arguments``, each in a process of its own (forked)."""
+    with multiprocessing.get_context("fork").Pool(len(arguments)) as pool:
+        return pool.starmap(function, arguments)
+
+
+def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dict:
+    torch.set_num_threads(1)
+    return result_to_arrays(METHODS[config.method].stage(config, seeds, task=task, progress=progress,
+                                                         evaluations=EvaluationProcess))
+
+
+def _finish_chunk(config: Config, arrays: dict, task: Task, progress: bool) -> dict:
+    torch.set_num_threads(1)
+    result = result_from_arrays(arrays, config, task)
+    METHODS[config.method].finish(result, progress)
+    return result_to_arrays(result)

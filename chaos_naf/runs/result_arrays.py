@@ -19,7 +19,8 @@ from ..paper.algorithm import HISTORY_KEYS, TrainingResult
 from ..paper.network import NAFEnsemble, tril_size
 from ..paper.task import Task
 
-__all__ = ["extra_fields", "result_to_arrays", "result_from_arrays", "check_result_arrays", "merge_arrays"]
+__all__ = ["extra_fields", "result_to_arrays", "result_from_arrays", "check_result_arrays", "merge_arrays",
+           "split_arrays"]
 
 
 def extra_fields(kind: type) -> list[str]:
@@ -121,3 +122,18 @@ def merge_arrays(parts) -> dict:
         else:
             merged[key] = np.concatenate([part[key] for part in parts], axis=1 if key.startswith("history/") else 0)
     return merged
+
+
+def split_arrays(arrays: dict, parts: int) -> list[dict]:
+    """The arrays of one run as those of ``parts`` consecutive chunks of its learners (as even as
+    ``np.array_split`` makes them): what :func:`merge_arrays` joins again."""
+    meta = json.loads(str(arrays["meta"]))
+    chunks = np.array_split(np.arange(len(meta["seeds"])), parts)
+    out = []
+    for rows in chunks:
+        part = {key: value[:, rows] if key.startswith("history/") else value[rows]
+                for key, value in arrays.items() if key != "meta"}
+        part["meta"] = np.array(json.dumps({**meta, "seeds": [meta["seeds"][i] for i in rows],
+                                            "trained_seeds": [meta["trained_seeds"][i] for i in rows]}))
+        out.append(part)
+    return out
