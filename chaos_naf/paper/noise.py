@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 __all__ = ["ou_paths"]
 
@@ -19,6 +18,9 @@ def ou_paths(generators, steps: int, dim: int, theta: float, sigma: float) -> np
     if not (np.isfinite(sigma) and sigma >= 0.0):
         raise ValueError(f"the OU scale sigma must be >= 0; got {sigma!r}")
     xi = np.stack([g.standard_normal((steps, dim)) for g in generators], axis=1)
-    # delta_k = (1 - theta) delta_{k-1} + sigma xi_{k-1}, delta_0 = 0
+    # delta_k = (1 - theta) delta_{k-1} + sigma xi_{k-1}, delta_0 = 0. Imported here: scipy.signal
+    # takes 1.6 s to import, a third of the package's import, and a reader of stored runs never draws noise
+    from scipy.signal import lfilter
+
     path = lfilter([0.0, sigma], [1.0, -(1.0 - theta)], xi, axis=0)
     return path
