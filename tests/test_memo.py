@@ -121,6 +121,48 @@ def test_a_bank_loop_is_stored_and_read_with_the_same_arrays_and_noise_stream(tm
     assert len(list(tmp_path.glob("bank-loop-*"))) == 5 and out["final_state"].shape == (2, 6, 2)
 
 
+def test_bank_loops_on_two_processes_are_the_loops_one_by_one(tmp_path):
+    """cached_bank_loops: the arrays, the stored entries and the noise generators' states of one
+    call each, with the missing loops computed in two processes; a generator shared by two loops
+    is refused (the second's draws depend on the first)."""
+    from chaos_naf.ours.bank import bank_over_starts
+    from chaos_naf.ours.baselines import OGYController, dlqr_gain, linearize
+    from chaos_naf.paper.systems import GumowskiMira
+    from chaos_naf.runs.evaluations import cached_bank_loops
+
+    system, target = GumowskiMira(), np.array([1.0, 0.0])
+    A, B = linearize(system, target)
+    group = [OGYController(dlqr_gain(A, B), target, radius=r) for r in (0.05, 0.2)]
+    starts = target + np.random.default_rng(0).uniform(-0.3, 0.3, (6, 2))
+
+    def loops(seed):
+        return [dict(system=system, controllers=group, starts=starts, steps=300, target=target,
+                     noise_sigma=sigma, rng=np.random.default_rng([seed, j])) for j, sigma in enumerate((1e-4, 1e-3))] \
+            + [dict(system=system, controllers=group[:1], starts=starts, steps=200, target=target, u_max=0.4)]
+
+    direct = [bank_over_starts(**loop) for loop in loops(5)]
+    after = [loop["rng"].random() for loop in loops(5)[:2]]
+    expected_after = []
+    for loop in loops(5)[:2]:
+        bank_over_starts(**loop)
+        expected_after.append(loop["rng"].random())
+    assert after != expected_after                       # the loops draw noise
+    for attempt in ("computed", "read"):
+        CACHE_LOG.clear()
+        asked = loops(5)
+        out = cached_bank_loops(asked, tmp_path, workers=2)
+        assert CACHE_LOG == [("bank-loop", attempt == "read")] * 3
+        assert [loop["rng"].random() for loop in asked[:2]] == expected_after
+        for got, want in zip(out, direct):
+            assert set(got) == set(want)
+            for name, value in want.items():
+                np.testing.assert_array_equal(got[name], value)
+    assert len(list(tmp_path.glob("bank-loop-*"))) == 3
+    shared = np.random.default_rng(1)
+    with pytest.raises(ValueError, match="generator"):
+        cached_bank_loops([dict(loop, rng=shared) for loop in loops(5)[:2]], tmp_path)
+
+
 def test_a_closed_loop_is_stored_and_read_as_the_same_closed_loop(tmp_path):
     from chaos_naf.ours.baselines import OGYController, dlqr_gain, linearize
     from chaos_naf.paper.evaluation import closed_loop

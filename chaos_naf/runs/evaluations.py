@@ -7,7 +7,8 @@ execution (:mod:`chaos_naf.runs.memo`).
   summarised by ``closed_loop_metrics``), one ``.npz`` per group;
 * :func:`probe_fixed_points` — the bias-removal method's closed-loop fixed-point probe
   (:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point`) of any policy ensemble with ``act``;
-* :func:`cached_bank_over_starts`, :func:`cached_closed_loop` —
+* :func:`cached_bank_over_starts`, :func:`cached_bank_loops` (many at once, on every core),
+  :func:`cached_closed_loop` —
   :func:`~chaos_naf.ours.bank.bank_over_starts` and ``closed_loop`` (any of the package's
   controllers and plants, perturbations included), stored whole;
 * :func:`evaluation_starts`, :func:`with_bias` — the same starts for every learner; the same
@@ -35,9 +36,10 @@ from ..paper.controller import Controller
 from ..paper.evaluation import ClosedLoop, closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
 from .memo import (array_digest, compute_all, computation, key_value, made_by_package, pickled_digest,
                    system_description)
+from .parallel import default_workers
 
 __all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "cached_bank_over_starts",
-           "cached_closed_loop", "evaluation_starts", "with_bias", "controllers_digest"]
+           "cached_bank_loops", "cached_closed_loop", "evaluation_starts", "with_bias", "controllers_digest"]
 
 #: Evaluations hold a start whose state moved less than SETTLE_TOL over SETTLE_WINDOW steps
 #: (:func:`~chaos_naf.paper.evaluation.closed_loop`): x_K of K = 10800 steps misplaced by at most
@@ -139,8 +141,26 @@ def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, c
     the same, read or computed. A plant or controller of a class defined outside the package (a
     notebook's own) has code no key covers: its loop is computed, never stored; so is every loop
     with ``cache_dir=None``."""
-    return _stored_loop("bank-loop", bank_over_starts, system, list(controllers), starts, steps, cache_dir, options,
-                        ("final_state", "final_input", "last_move", "final_error"))
+    [arrays] = cached_bank_loops([dict(options, system=system, controllers=controllers, starts=starts, steps=steps)],
+                                 cache_dir, workers=1)
+    return arrays
+
+
+def cached_bank_loops(loops: Sequence[dict], cache_dir, workers: int | None = None) -> list[dict]:
+    """:func:`cached_bank_over_starts` of every loop of ``loops`` (each the dict of its arguments:
+    ``system``, ``controllers``, ``starts``, ``steps`` and the options), in order; the missing ones
+    are computed in ``workers`` forked processes (None: every core), dearest first. The same arrays
+    as one call each. Each loop with observation noise needs a generator of its own."""
+    generators = [id(loop["rng"]) for loop in loops if loop.get("rng") is not None]
+    if len(set(generators)) != len(generators):
+        raise ValueError("loops computed together need a generator (rng) each: the draws of one would depend "
+                         "on the loops before it")
+    requests = [(loop["system"], list(loop["controllers"]), loop["starts"], loop["steps"],
+                 {k: v for k, v in loop.items() if k not in ("system", "controllers", "starts", "steps")})
+                for loop in loops]
+    return _stored_loops("bank-loop", bank_over_starts, requests, cache_dir,
+                         ("final_state", "final_input", "last_move", "final_error"),
+                         default_workers() if workers is None else workers)
 
 
 def _one_loop(system, controllers, starts, steps, **options) -> dict:
@@ -151,40 +171,54 @@ def cached_closed_loop(system, controller, starts, steps: int, cache_dir, **opti
     """:func:`~chaos_naf.paper.evaluation.closed_loop` ``(system, controller, starts, steps,
     **options)`` of one controller, stored as ``{cache_dir}/loop-{key}.npz`` with the key and the
     rules of :func:`cached_bank_over_starts`: the same :class:`ClosedLoop`, computed once."""
-    arrays = _stored_loop("loop", _one_loop, system, [controller], starts, steps, cache_dir, options,
-                          ("final_state", "final_input", "last_move", "diverged", "final_abs_u"))
+    [arrays] = _stored_loops("loop", _one_loop, [(system, [controller], starts, steps, options)], cache_dir,
+                             ("final_state", "final_input", "last_move", "diverged", "final_abs_u"))
     return ClosedLoop(**{f.name: arrays.get(f.name) for f in dataclasses.fields(ClosedLoop)})
 
 
-def _stored_loop(kind: str, run, system, controllers: list, starts, steps: int, cache_dir, options: dict,
-                 required: tuple) -> dict:
-    """``run(system, controllers, starts, steps, **options)`` (a dict of arrays) through the store."""
-    rng = options.get("rng")
-    if cache_dir is None or not all(made_by_package(o) for o in (system, *controllers)):
-        return run(system, controllers, starts, steps, **options)
-    starts = np.asarray(starts, dtype=float)
-    plain = {k: v for k, v in options.items() if k != "rng"}
-    # A stateful controller (delayed feedback) enters as the loop starts it: reset on the starts.
-    as_started = [_reset_copy(c, starts) if c.stateful else c for c in controllers]
-    key = {"objects": pickled_digest((system, as_started)),
-           "starts": array_digest([starts]), "steps": int(steps), "options": plain,
-           "rng": None if rng is None else rng.bit_generator.state}
+def _reset_copy(controller, starts: np.ndarray):
+    twin = copy.deepcopy(controller)
+    twin.reset(starts)
+    return twin
 
-    def compute() -> dict:
-        arrays = dict(run(system, controllers, starts, steps, **options))
+
+def _stored_loops(kind: str, run, requests: list, cache_dir, required: tuple, workers: int = 1) -> list[dict]:
+    """``run(system, controllers, starts, steps, **options)`` (a dict of arrays) of every request
+    ``(system, controllers, starts, steps, options)`` through the store, the missing ones in
+    ``workers`` processes."""
+    results: list = [None] * len(requests)
+    entries, stored = [], []
+    for i, (system, controllers, starts, steps, options) in enumerate(requests):
+        rng = options.get("rng")
+        if cache_dir is None or not all(made_by_package(o) for o in (system, *controllers)):
+            results[i] = run(system, controllers, starts, steps, **options)
+            continue
+        starts = np.asarray(starts, dtype=float)
+        plain = {k: v for k, v in options.items() if k != "rng"}
+        # A stateful controller (delayed feedback) enters as the loop starts it: reset on the starts.
+        as_started = [_reset_copy(c, starts) if c.stateful else c for c in controllers]
+        key = {"objects": pickled_digest((system, as_started)),
+               "starts": array_digest([starts]), "steps": int(steps), "options": plain,
+               "rng": None if rng is None else rng.bit_generator.state}
+
+        def compute(system=system, controllers=controllers, starts=starts, steps=steps, options=options) -> dict:
+            arrays = dict(run(system, controllers, starts, steps, **options))
+            if options.get("rng") is not None:
+                arrays["rng_state_after"] = np.array(json.dumps(options["rng"].bit_generator.state))
+            return arrays
+
+        entries.append(computation(kind, key_value(key), compute, cache_dir,
+                                   cost=len(controllers) * len(starts), sources=_SOURCES,
+                                   required=required + (("rng_state_after",) if rng is not None else ())))
+        stored.append(i)
+    for i, (arrays, _) in zip(stored, compute_all(entries, workers)):
+        arrays = dict(arrays)
+        state = arrays.pop("rng_state_after", None)
+        rng = requests[i][4].get("rng")
         if rng is not None:
-            arrays["rng_state_after"] = np.array(json.dumps(rng.bit_generator.state))
-        return arrays
-
-    entry = computation(kind, key_value(key), compute, cache_dir,
-                        cost=len(controllers) * len(starts), sources=_SOURCES,
-                        required=required + (("rng_state_after",) if rng is not None else ()))
-    [(arrays, _)] = compute_all([entry])
-    arrays = dict(arrays)
-    state = arrays.pop("rng_state_after", None)
-    if rng is not None:
-        rng.bit_generator.state = json.loads(str(state))
-    return arrays
+            rng.bit_generator.state = json.loads(str(state))
+        results[i] = arrays
+    return results
 
 
 def evaluation_starts(task, config, count: int, seed: int) -> np.ndarray:
