@@ -27,7 +27,7 @@ from .noise import ou_paths
 from .task import Task, make_task
 from .validation import check_integer
 
-__all__ = ["LearnerStreams", "BatchedAdam", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
+__all__ = ["LearnerStreams", "BatchedAdam", "flatten", "flat_views", "flat_width", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
            "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes", "torch_threads_for"]
 
 #: Per-behaviour records, each an array of shape (M, E).
@@ -53,42 +53,70 @@ class LearnerStreams:
 
 class BatchedAdam:
     """Adam (Kingma & Ba) on stacked per-learner weights, with a per-learner step count and a mask:
-    a learner that does not update this round keeps its weights *and* its moments unchanged."""
+    a learner that does not update this round keeps its weights *and* its moments unchanged.
+
+    The moments of all weight tensors live in one (E, P) array each (P weights per learner;
+    ``exp_avg`` and ``exp_avg_sq`` are views of it in the weights' shapes), so that a step is a
+    dozen operations on one array, not on every tensor: the same numbers, element by element."""
 
     def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
         self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.steps = torch.zeros(self.params[0].shape[0], dtype=torch.float64, device=self.params[0].device)
+        first = self.params[0]
+        self._flat_exp_avg = torch.zeros(first.shape[0], flat_width(self.params), dtype=first.dtype,
+                                         device=first.device)
+        self._flat_exp_avg_sq = torch.zeros_like(self._flat_exp_avg)
+        self.exp_avg = flat_views(self._flat_exp_avg, self.params)
+        self.exp_avg_sq = flat_views(self._flat_exp_avg_sq, self.params)
+        self.steps = torch.zeros(first.shape[0], dtype=torch.float64, device=first.device)
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor], active: torch.Tensor) -> None:
         beta1, beta2 = self.betas
         self.steps += active.to(self.steps.dtype)
         t = self.steps.clamp(min=1)
-        correction1 = (1 - beta1 ** t).to(self.params[0].dtype)
-        correction2 = (1 - beta2 ** t).to(self.params[0].dtype)
-        every = bool(active.all())      # the usual case: the same numbers without the masks
-        for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq):
-            mask = active.view(-1, *([1] * (p.dim() - 1)))
-            shape = (-1, *([1] * (p.dim() - 1)))
-            if every:
-                m.mul_(beta1).add_((1 - beta1) * g)
-                v.mul_(beta2).add_((1 - beta2) * g * g)
-            else:
-                m.copy_(torch.where(mask, beta1 * m + (1 - beta1) * g, m))
-                v.copy_(torch.where(mask, beta2 * v + (1 - beta2) * g * g, v))
-            update = (m / correction1.view(shape)) / ((v / correction2.view(shape)).sqrt() + self.eps)
-            p.sub_(self.lr * update if every else torch.where(mask, self.lr * update, torch.zeros_like(update)))
+        correction1 = (1 - beta1 ** t).to(self.params[0].dtype).view(-1, 1)
+        correction2 = (1 - beta2 ** t).to(self.params[0].dtype).view(-1, 1)
+        g, m, v = flatten(grads), self._flat_exp_avg, self._flat_exp_avg_sq
+        if bool(active.all()):      # the usual case: the same numbers without the masks
+            m.mul_(beta1).add_((1 - beta1) * g)
+            v.mul_(beta2).add_((1 - beta2) * g * g)
+            change = self.lr * ((m / correction1) / ((v / correction2).sqrt() + self.eps))
+        else:
+            mask = active.view(-1, 1)
+            m.copy_(torch.where(mask, beta1 * m + (1 - beta1) * g, m))
+            v.copy_(torch.where(mask, beta2 * v + (1 - beta2) * g * g, v))
+            update = (m / correction1) / ((v / correction2).sqrt() + self.eps)
+            change = torch.where(mask, self.lr * update, torch.zeros_like(update))
+        for p, delta in zip(self.params, flat_views(change, self.params)):
+            p.sub_(delta)
 
     @torch.no_grad()
     def reset(self, rows: Sequence[int]) -> None:
         """Forget the moments and step counts of the learners ``rows`` (a fresh optimiser for them)."""
         rows = list(rows)
-        for m, v in zip(self.exp_avg, self.exp_avg_sq):
-            m[rows] = 0.0
-            v[rows] = 0.0
+        self._flat_exp_avg[rows] = 0.0
+        self._flat_exp_avg_sq[rows] = 0.0
         self.steps[rows] = 0.0
+
+
+def flat_width(tensors: Sequence[torch.Tensor]) -> int:
+    """P: the number of entries per learner of stacked tensors (E, ...) together."""
+    return sum(t[0].numel() for t in tensors)
+
+
+def flatten(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Stacked tensors (E, ...) side by side as one (E, P) array (a copy), in their order."""
+    return torch.cat([t.reshape(t.shape[0], -1) for t in tensors], dim=1)
+
+
+def flat_views(flat: torch.Tensor, like: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """Views of the columns of ``flat`` (E, P) in the shapes of ``like``, the inverse of :func:`flatten`."""
+    views, start = [], 0
+    for t in like:
+        size = t[0].numel()
+        views.append(flat[:, start:start + size].view(t.shape))
+        start += size
+    return views
 
 
 def td_targets(reward: torch.Tensor, next_value: torch.Tensor, terminal: torch.Tensor, gamma: float,
@@ -139,7 +167,8 @@ class Learners:
         self.seeds = [s.seed for s in self.streams]
         n, m = task.system.state_dim, task.system.input_dim
         self.network = NAFEnsemble([s.init for s in streams], n, m, config.hidden, config.mu_scale, config.device)
-        self.target = self.network.clone_params()                       # line 3
+        self._flat_target = flatten(self.network.clone_params())          # line 3, as one (E, P) array
+        self.target = flat_views(self._flat_target, self.network.params)   # ... seen in the weights' shapes
         self.optimiser = BatchedAdam(self.network.params, config.learning_rate)
         self.buffers = ReplayBuffers(len(streams), config.buffer_size, n, m)  # line 1
         self.device = self.network.device
@@ -163,7 +192,8 @@ class Learners:
         tensors in the order and shapes of :attr:`NAFEnsemble.params`, learner i in row i, copied
         into the network and the target network (line 3). Optimiser, buffers and streams stay fresh."""
         self.network.load_learner_params(params)  # checks count and shapes
-        self.target = self.network.clone_params()
+        with torch.no_grad():
+            self._flat_target.copy_(flatten(self.network.params))
 
     def _tensor(self, array: np.ndarray, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(array, dtype=dtype, device=self.device)
@@ -181,7 +211,7 @@ class Learners:
         s, u, s_next = self._tensor(batch.s), self._tensor(batch.u), self._tensor(batch.s_next)
         r, terminal = self._tensor(batch.r), self._tensor(batch.terminal, torch.bool)
         with torch.no_grad():
-            next_value = self.network.forward(s_next, self.target).value
+            next_value = self.network.value(s_next, self.target)
             target = td_targets(r, next_value, terminal, config.gamma, config.td_target_clip)
         q = self.network.forward(s).q_value(u)
         loss_per_learner = ((q - target) ** 2).mean(dim=1)
@@ -190,13 +220,9 @@ class Learners:
         self.optimiser.step(grads, active)                               # line 13
         every = bool(active_learners.all())
         with torch.no_grad():                                            # line 14, Eq. (13)
-            for theta, theta_minus in zip(self.network.params, self.target):
-                soft = config.beta * theta + (1 - config.beta) * theta_minus
-                if every:
-                    theta_minus.copy_(soft)
-                else:
-                    mask = active.view(-1, *([1] * (theta.dim() - 1)))
-                    theta_minus.copy_(torch.where(mask, soft, theta_minus))
+            theta_minus = self._flat_target
+            soft = config.beta * flatten(self.network.params) + (1 - config.beta) * theta_minus
+            theta_minus.copy_(soft if every else torch.where(active.view(-1, 1), soft, theta_minus))
         self.network.weights_changed()
         losses[active_learners] = loss_per_learner.detach().cpu().numpy()[active_learners]
         return losses

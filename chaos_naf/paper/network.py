@@ -54,7 +54,10 @@ class NAFOutput(NamedTuple):
 
     def advantage(self, u: torch.Tensor) -> torch.Tensor:
         """``A(s, u) = -1/2 (u - mu)^T P_L P_L^T (u - mu)`` (Eq. 9), shape (E, B); A <= 0, A(s, mu) = 0."""
-        z = (self.L.transpose(-1, -2) @ (u - self.mu).unsqueeze(-1)).squeeze(-1)
+        if self.L.shape[-1] == 1:   # m = 1: the 1 x 1 product is one multiplication, the same number
+            z = self.L[..., 0] * (u - self.mu)
+        else:
+            z = (self.L.transpose(-1, -2) @ (u - self.mu).unsqueeze(-1)).squeeze(-1)
         return -0.5 * (z * z).sum(-1)
 
     def q_value(self, u: torch.Tensor) -> torch.Tensor:
@@ -119,11 +122,18 @@ class NAFEnsemble:
         value = h[..., 0]
         mu = self.mu_scale * torch.tanh(h[..., 1:1 + m])
         entries = h[..., 1 + m:]
+        if m == 1:   # P_L is the 1 x 1 matrix exp(entry): the same numbers without the scatter
+            return NAFOutput(value, mu, torch.exp(entries).unsqueeze(-1))
         L = torch.zeros(*h.shape[:-1], m, m, dtype=h.dtype, device=h.device)
         L[..., self._tril_rows, self._tril_cols] = entries
         diagonal = torch.arange(m, device=h.device)
         L[..., diagonal, diagonal] = torch.exp(L[..., diagonal, diagonal])
         return NAFOutput(value, mu, L)
+
+    def value(self, s: torch.Tensor, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        """``V(s)`` alone, shape (E, B): :meth:`forward`'s ``value`` without the other heads (the
+        TD target of Algorithm 1 line 12 needs only it)."""
+        return self._last_layer(s, self.params if params is None else params)[..., 0]
 
     def __call__(self, s: torch.Tensor) -> NAFOutput:
         return self.forward(s)
