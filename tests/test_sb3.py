@@ -114,3 +114,30 @@ def test_evaluations_are_cached_by_what_determines_them(model_and_actors, tiny_t
         assert first[name][0]["final_state"].shape == (2, 4, 2)
         row = outcome_row(first[name][0])
         assert row["learners"] == 2 and 0 <= row["captures"] <= 2
+
+
+@pytest.mark.parametrize("kind", ["sb3", "naf"])
+def test_probes_in_pieces_are_the_probe_of_the_whole(kind, model_and_actors, tiny_task, tiny_config, tmp_path,
+                                                     monkeypatch):
+    """Chapter 11 probes a network in pieces of learners, cached and computed on every core: the
+    numbers are bitwise those of one probe of the whole network, and a second call reads them."""
+    from chaos_naf.paper.network import NAFEnsemble
+    from chaos_naf.runs import evaluations
+
+    _, actors, _ = model_and_actors
+    if kind == "sb3":
+        network = SB3Actors([[p * np.float32(1 + 0.1 * i) for p in actors.learner(0)] for i in range(5)],
+                            actors.mu_scale, 1)
+    else:
+        network = NAFEnsemble([np.random.default_rng(i) for i in range(5)], 2, 1, tiny_config.hidden,
+                              tiny_config.mu_scale)
+    config = Config.for_method("bias-removal", probe_steps=20, probe_refinements=1)
+    whole = closed_loop_fixed_point(tiny_task, network, config)
+    monkeypatch.setattr(evaluations, "PROBE_PIECE", 2)
+    for workers, cache, read in ((1, tmp_path / "one", False), (2, tmp_path / "two", False),
+                                 (2, tmp_path / "two", True)):
+        [(found, hit)] = evaluations.probe_fixed_points({"net": network}, tiny_task, config, cache, workers).values()
+        assert hit == read
+        for field in found._fields:
+            assert np.array_equal(getattr(found, field), getattr(whole, field), equal_nan=True), field
+    assert len(list((tmp_path / "two").glob("probe-*.npz"))) == 3      # pieces of 2, 2 and 1 learners

@@ -217,6 +217,11 @@ class SB3Actors:
         mu = numpy_policy(layers, h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
         return mu[:, 0] if single else mu
 
+    def of_learners(self, rows) -> "SB3Actors":
+        """The actors ``rows`` alone (actor ``rows[j]`` in row j), with the same numbers for each."""
+        rows = np.asarray(list(rows), dtype=np.int64)
+        return SB3Actors([p[rows] for p in self.params], self.mu_scale, self.input_dim)
+
     def learner(self, i: int) -> list[np.ndarray]:
         """Learner ``i``'s weights in NAF's layout, ``[W0 (in, out), b0 (out,), ...]``."""
         return [p[i] for p in self.params]

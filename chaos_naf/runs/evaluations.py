@@ -103,31 +103,43 @@ PROBE_SETTINGS = ("probe_offsets", "probe_spacings", "probe_steps", "probe_preci
                   "probe_refinements")
 
 
+#: Learners per stored probe: a network's probe is computed (and cached) in pieces of this many
+#: learners, so that the pieces of one large ensemble share the cores. A learner's probe is its own
+#: (every learner's product is a matrix of its own), so the pieces give the numbers of the whole.
+PROBE_PIECE = 25
+
+
 def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: int = 1) -> dict:
     """:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` of every network of
     ``networks`` (name → an :class:`~chaos_naf.ours.sb3.SB3Actors` or a NAF's
-    :class:`~chaos_naf.paper.network.NAFEnsemble`; the key hashes its weights ``params`` and
-    ``mu_scale``) with the probe settings of ``probe_config`` (the ``bias-removal`` method's:
-    float64, tolerance 1e-13, three refinements), each cached, the missing ones computed in
-    ``workers`` processes. Returns name → ``(FixedPointProbe, from_cache)``."""
+    :class:`~chaos_naf.paper.network.NAFEnsemble`, each with ``of_learners``) with the probe
+    settings of ``probe_config`` (the ``bias-removal`` method's: float64, tolerance 1e-13, three
+    refinements). Each network is probed in pieces of :data:`PROBE_PIECE` learners, each piece
+    cached (its key hashes the piece's weights ``params`` and ``mu_scale``), the missing ones
+    computed in ``workers`` processes, dearest first; the same numbers as one probe of the whole
+    network. Returns name → ``(FixedPointProbe, from_cache)``, ``from_cache`` True when every
+    piece was read."""
     settings = {name: getattr(probe_config, name) for name in PROBE_SETTINGS}
-    computations = []
-    for network in networks.values():
-        weights = [p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p) for p in network.params]
-        key = {"network": array_digest(weights + [np.asarray([network.mu_scale])]),
-               "system": system_description(task.system), "region": [list(task.region.low), list(task.region.high)],
-               "probe": settings}
-        computations.append(computation("probe", key, functools.partial(_probe, task, network, probe_config),
-                                        cache_dir, cost=network.n_learners, required=FixedPointProbe._fields,
-                                        sources=_SOURCES))
-    return {name: (FixedPointProbe(**{f: arrays[f] for f in FixedPointProbe._fields}), hit)
-            for name, (arrays, hit) in zip(networks, compute_all(computations, workers))}
-
-
-def _reset_copy(controller, starts: np.ndarray):
-    twin = copy.deepcopy(controller)
-    twin.reset(starts)
-    return twin
+    computations, pieces_of = [], {}
+    for name, network in networks.items():
+        pieces_of[name] = []
+        for start in range(0, network.n_learners, PROBE_PIECE):
+            rows = range(start, min(start + PROBE_PIECE, network.n_learners))
+            piece = network if len(rows) == network.n_learners else network.of_learners(rows)
+            weights = [p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p) for p in piece.params]
+            key = {"network": array_digest(weights + [np.asarray([piece.mu_scale])]),
+                   "system": system_description(task.system),
+                   "region": [list(task.region.low), list(task.region.high)], "probe": settings}
+            pieces_of[name].append(len(computations))
+            computations.append(computation("probe", key, functools.partial(_probe, task, piece, probe_config),
+                                            cache_dir, cost=piece.n_learners, required=FixedPointProbe._fields,
+                                            sources=_SOURCES))
+    done = compute_all(computations, workers)
+    found = {}
+    for name, indices in pieces_of.items():
+        fields = {f: np.concatenate([done[i][0][f] for i in indices]) for f in FixedPointProbe._fields}
+        found[name] = (FixedPointProbe(**fields), all(done[i][1] for i in indices))
+    return found
 
 
 def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, cache_dir, **options) -> dict:

@@ -178,12 +178,6 @@ def _final_of_rows(learners: Learners, rows) -> dict:
                           learners.config.final_eval_starts, with_reference_start=True)
 
 
-def _train_chunk(config: Config, seeds: list, task: Task, progress: bool, beside: bool) -> dict:
-    torch.set_num_threads(1)
-    return result_to_arrays(train(config, seeds, task=task, progress=progress,
-                                  evaluations=EvaluationProcess if beside else None))
-
-
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
     """:func:`chaos_naf.train` on ``workers`` processes (default: the cores available; 1 runs in this
