@@ -3,8 +3,9 @@
     python experiments/ablations.py [--learners 100] [--behaviours 20] [--cache runs/ablation-cache]
                                     [--workers N] [--ray-address ADDRESS]
 
-Variants run in parallel: ``--workers`` local processes (default: the cores available), or the
-tasks of a Ray cluster with ``--ray-address`` (``pip install ray``; ``auto`` joins a running
+Variants run in parallel: ``--workers`` local processes (default: the cores available;
+:func:`chaos_naf.runs.ablation.run_ablations`, which trains a training that two variants share
+once), or the tasks of a Ray cluster with ``--ray-address`` (``pip install ray``; ``auto`` joins a running
 cluster). Every variant is deterministic from its seeds, so the table is the same as a sequential
 run's (``--workers 1``). Results are cached, so a rerun after an interruption only trains what is
 missing (with Ray, the cache folder must be shared by the workers).
@@ -13,10 +14,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from concurrent.futures import ProcessPoolExecutor
-import multiprocessing
 
-from chaos_naf.runs.ablation import ABLATIONS, ablation_config, ablation_row, variant_result
+from chaos_naf.runs.ablation import ABLATIONS, ablation_config, ablation_row, run_ablations, variant_result
 from chaos_naf.runs.parallel import default_workers
 
 
@@ -38,11 +37,7 @@ def run_variants(names, learners: int, behaviours: int, cache: str, workers: int
         remote = ray.remote(one_variant)
         rows = ray.get([remote.remote(name, learners, behaviours, cache) for name in names])
         return dict(zip(names, rows))
-    if workers <= 1:
-        return {name: one_variant(name, learners, behaviours, cache) for name in names}
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        futures = {name: pool.submit(one_variant, name, learners, behaviours, cache) for name in names}
-        return {name: future.result() for name, future in futures.items()}
+    return run_ablations(names, range(learners), behaviours, cache, progress=False, workers=workers)
 
 
 def main(argv=None) -> int:

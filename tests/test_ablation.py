@@ -79,3 +79,29 @@ def test_an_ablation_row_is_computed_once_and_then_read(tmp_path, monkeypatch):
     assert ablation.cached_ablation_row("paper", range(3), 4, tmp_path, progress=False) == row
     assert len(calls) == 3
     assert ablation.cached_ablation_row("paper", range(3), 4, None, progress=False) == row and len(calls) == 4
+
+
+def test_ablations_side_by_side_are_the_rows_one_after_the_other(tiny_config, tiny_task, tmp_path, monkeypatch):
+    """run_ablations on two processes: each distinct training once (two variants share the paper's),
+    the trainings side by side, then the rows; the same rows as one variant after the other."""
+    import chaos_naf.paper.task as task_module
+    import chaos_naf.runs.ablation as ablation
+
+    tiny = {k: getattr(tiny_config, k) for k in ("steps_per_behaviour", "update_interval", "observe_initial",
+                                                 "observe_steps", "eval_starts", "final_eval_starts",
+                                                 "learning_starts")}
+    monkeypatch.setattr(ablation, "ABLATIONS", {
+        "paper": lambda M: Config.for_method("paper", behaviours=M, **tiny),
+        "sigma 0.5": lambda M: Config.for_method("paper", behaviours=M, ou_sigma=0.5, **tiny),
+        "bias removal on the paper's stage 1": lambda M: Config.for_method(
+            "bias-removal", behaviours=M, ou_sigma=0.2, td_target_clip=None, restart_checks=(), retrain_attempts=0,
+            **FLOAT32_PROBES, **tiny)})
+    monkeypatch.setattr(task_module, "estimate_fixed_points", lambda *a, **k: tiny_task.estimate)
+    names = list(ablation.ABLATIONS)
+    apart = ablation.run_ablations(names, [0, 1], 2, tmp_path / "apart", progress=False, workers=1)
+    together = ablation.run_ablations(names, [0, 1], 2, tmp_path / "together", progress=False, workers=2)
+    assert list(together) == names and len(list((tmp_path / "together").glob("train-*.npz"))) == 2
+    for name in names:
+        assert {k: v for k, v in together[name].items() if k != "wall_time_s"} == \
+               {k: v for k, v in apart[name].items() if k != "wall_time_s"}
+    assert ablation.run_ablations(names, [0, 1], 2, tmp_path / "together", progress=False, workers=2) == together
