@@ -19,6 +19,12 @@ Figures, each measured in a fresh process whose ``chaos_naf`` is the tree being 
 
 ``--against REV`` checks REV out into a temporary git worktree, measures it in the same run with the
 same sizes, and prints the ratio REV / this tree for every figure.
+
+On a shared machine a figure varies by ±20 % from one run to the next, and by 2x now and then
+(another tenant's load only ever slows a run down), so figures 1, 2 and 4 are measured
+``--repeat N`` times (default 3) in fresh processes, the two sides taking turns (REV, this tree,
+REV, ...), and the best round is printed (the shortest time, the highest rate), as ``timeit``
+advises; the protocol run (minutes) is measured once per side, in the first round.
 """
 from __future__ import annotations
 
@@ -106,15 +112,31 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
 
 
 # ------------------------------------------------------------------------------------ reporting
-def _run_in(tree: Path, args) -> dict:
+def _run_in(tree: Path, args, protocol: int) -> dict:
     """Measure the package in ``tree`` in a fresh process (its folder first on the import path)."""
-    command = [sys.executable, str(Path(__file__).resolve()), "--measure", "--protocol", str(args.protocol),
+    command = [sys.executable, str(Path(__file__).resolve()), "--measure", "--protocol", str(protocol),
                "--device", args.device] + (["--quick"] if args.quick else [])
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run(command, cwd=tempfile.gettempdir(), env=env, capture_output=True, text=True)
     if out.returncode:
         raise SystemExit(f"bench.py: measuring {tree} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _best(rounds: list[dict]) -> dict:
+    """The figures of several rounds of one side: of every number measured in each round the best
+    (the shortest time, the highest rate ``*_per_s``); what only the first round measured (the
+    protocol) or holds (names, versions) as there."""
+    merged = {}
+    for key, first in rounds[0].items():
+        values = [r[key] for r in rounds if key in r]
+        if isinstance(first, dict):
+            merged[key] = _best(values)
+        elif isinstance(first, float) and len(values) == len(rounds):
+            merged[key] = max(values) if key.endswith("_per_s") else min(values)
+        else:
+            merged[key] = first
+    return merged
 
 
 def _rows(figures: dict) -> list[tuple[str, float, str]]:
@@ -134,33 +156,54 @@ def _rows(figures: dict) -> list[tuple[str, float, str]]:
     return rows
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line (``bench.py: error: ...``) and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="bench.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="K = 2000 and a smaller region estimate")
     parser.add_argument("--protocol", type=int, default=60, metavar="M",
                         help="behaviours of the 100-learner protocol run (default 60; 0 skips it)")
     parser.add_argument("--against", metavar="REV", help="also measure this git revision and print ratios")
     parser.add_argument("--device", default="cpu", help="also time figure 2 on this torch device (e.g. cuda)")
+    parser.add_argument("--repeat", type=int, default=3, metavar="N",
+                        help="rounds of figures 1, 2 and 4 per side, the best printed (default 3)")
     parser.add_argument("--json", action="store_true", help="also print all figures as one JSON object")
     parser.add_argument("--measure", action="store_true", help=argparse.SUPPRESS)  # one side, as JSON
     args = parser.parse_args(argv)
     if args.protocol < 0:
         parser.error(f"--protocol must be >= 0; got {args.protocol}")
+    if args.repeat < 1:
+        parser.error(f"--repeat must be >= 1; got {args.repeat}")
+    if args.against and subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet",
+                                        f"{args.against}^{{commit}}"], capture_output=True).returncode:
+        parser.error(f"--against: {args.against!r} is not a commit of this repository")
     if args.measure:
         print(json.dumps(measure(args.quick, args.protocol, args.device)))
         return 0
     print(f"chaos_naf benchmark ({'quick' if args.quick else 'paper sizes'}); python {platform.python_version()}, "
-          f"{os.cpu_count()} cpu(s), load average {os.getloadavg()[0]:.1f}", flush=True)
-    sides = {"this tree": _run_in(ROOT, args)}
+          f"{os.cpu_count()} cpu(s), load average {os.getloadavg()[0]:.1f}; "
+          f"best of {args.repeat} round(s), sides taking turns", flush=True)
+    trees = {"this tree": ROOT}
+    worktree = None
     if args.against:
-        folder = Path(tempfile.mkdtemp(prefix="chaos_naf-bench-"))
-        worktree = folder / "tree"
+        worktree = Path(tempfile.mkdtemp(prefix="chaos_naf-bench-")) / "tree"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.against],
                        check=True, capture_output=True)
-        try:
-            sides = {args.against: _run_in(worktree, args), **sides}
-        finally:
+        trees = {args.against: worktree, **trees}
+    try:
+        rounds = {name: [] for name in trees}
+        for r in range(args.repeat):
+            for name, tree in trees.items():
+                rounds[name].append(_run_in(tree, args, args.protocol if r == 0 else 0))
+    finally:
+        if worktree is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
+    sides = {name: _best(figures) for name, figures in rounds.items()}
     names = list(sides)
     table = {name: _rows(figures) for name, figures in sides.items()}
     print(f"{'figure':62s}" + "".join(f"{name:>14s}" for name in names) + ("   ratio" if len(names) == 2 else ""))
