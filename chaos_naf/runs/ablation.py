@@ -2,12 +2,9 @@
 from __future__ import annotations
 
 import functools
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from ..ours.bias_removal import BiasRemovalResult, retrain_failures
 from ..ours.methods import Config
@@ -16,7 +13,7 @@ from .cache import cache_key, cached_train
 from .memo import computation, compute_all
 from .outcomes import (EXACT_DISTANCE, EXACT_INPUT, captures, exact, precise, precise_from_reference_start,
                        share_confidence_interval)
-from .parallel import default_workers
+from .parallel import default_workers, in_processes
 
 __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "cached_ablation_row", "run_ablations", "training_config",
            "variant_result"]
@@ -137,8 +134,7 @@ def cached_ablation_row(name: str, seeds: Sequence[int], behaviours: int, cache_
 
 
 def _train_one(config: Config, seeds: list, cache_dir, progress: bool) -> None:
-    torch.set_num_threads(1)
-    cached_train(config, seeds, cache_dir, progress, workers=1)
+    cached_train(config, seeds, cache_dir, progress, workers=1)   # stored; nothing to send back
 
 
 def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, cache_dir="_cache",
@@ -164,10 +160,8 @@ def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, c
         [config] = needed.values()
         cached_train(config, seeds, cache_dir, progress, workers=workers)
     elif needed:
-        with ProcessPoolExecutor(min(workers, len(needed)), mp_context=multiprocessing.get_context("fork")) as pool:
-            dearest_first = sorted(needed.values(), key=lambda c: (c.retrain_attempts > 0, bool(c.restart_checks)),
-                                   reverse=True)   # retraining, then restarts: the longest first
-            for done in [pool.submit(_train_one, config, seeds, cache_dir, progress and i == 0)
-                         for i, config in enumerate(dearest_first)]:
-                done.result()
+        dearest_first = sorted(needed.values(), key=lambda c: (c.retrain_attempts > 0, bool(c.restart_checks)),
+                               reverse=True)   # retraining, then restarts: the longest first
+        in_processes(_train_one, [(config, seeds, cache_dir, progress and i == 0)
+                                  for i, config in enumerate(dearest_first)], workers)
     return {name: _as_row(arrays) for name, (arrays, _) in zip(names, compute_all(entries, workers))}

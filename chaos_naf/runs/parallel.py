@@ -34,7 +34,7 @@ from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays, split_arrays
 
-__all__ = ["train_in_parallel", "default_workers", "EvaluationProcess", "evaluations_on_cores"]
+__all__ = ["train_in_parallel", "default_workers", "EvaluationProcess", "evaluations_on_cores", "in_processes"]
 
 
 def default_workers() -> int:
@@ -202,7 +202,7 @@ def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | No
             result = method.stage(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess)
         else:
             parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
-            arrays = _in_processes(_train_chunk, [(config, part, task, progress and i == 0)
+            arrays = in_processes(_train_chunk, [(config, part, task, progress and i == 0)
                                                   for i, part in enumerate(parts)])
             result = result_from_arrays(merge_arrays(arrays), config, task)
         if method.finish is not None:
@@ -211,17 +211,19 @@ def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | No
                 method.finish(result, progress)
             else:
                 parts = split_arrays(result_to_arrays(result), finishers)
-                arrays = _in_processes(_finish_chunk, [(config, part, task, progress and i == 0)
+                arrays = in_processes(_finish_chunk, [(config, part, task, progress and i == 0)
                                                        for i, part in enumerate(parts)])
                 result = result_from_arrays(merge_arrays(arrays), config, task)
     result.wall_time_s = time.perf_counter() - started
     return result
 
 
-def _in_processes(function, arguments: list) -> list:
-    """``function(*a)`` for every ``a`` of ``arguments``, each in a process of its own (forked)."""
-    with multiprocessing.get_context("fork").Pool(len(arguments)) as pool:
-        return pool.starmap(function, arguments)
+def in_processes(function, arguments: list, workers: int | None = None) -> list:
+    """``function(*a)`` for every ``a`` of ``arguments``, in forked processes: one each, or at most
+    ``workers``, which take the arguments in their order (put the dearest first)."""
+    processes = len(arguments) if workers is None else min(workers, len(arguments))
+    with multiprocessing.get_context("fork").Pool(processes) as pool:
+        return pool.starmap(function, arguments, chunksize=1)
 
 
 def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dict:
