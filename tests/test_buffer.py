@@ -54,7 +54,7 @@ def test_wrap_around_overwrites_oldest():
     _, values = stored_rows(buffers, 0)
     assert values == {2.0, 3.0, 4.0}
     # the ring: slot 0 holds 3, slot 1 holds 4, slot 2 holds 2
-    np.testing.assert_array_equal(buffers._data[0, :3, 0], [3.0, 4.0, 2.0])
+    np.testing.assert_array_equal(buffers.storage[0, :3, 0], [3.0, 4.0, 2.0])
 
 
 def test_capacity_one():
@@ -68,25 +68,25 @@ def test_capacity_one():
 
 def test_growth_by_doubling_keeps_earlier_rows():
     buffers = ReplayBuffers(2, 10000, 2, 1)
-    assert buffers._data.shape[1] == 4096  # starts small
+    assert buffers.storage.shape[1] == 4096  # starts small
     mask = np.array([True, False])
     for k in range(5000):
         buffers.add(mask, *transition(2, k))
-    assert buffers._data.shape[1] == 8192  # doubled once
-    np.testing.assert_array_equal(buffers._data[0, :5000, 0], np.arange(5000))
+    assert buffers.storage.shape[1] == 8192  # doubled once
+    np.testing.assert_array_equal(buffers.storage[0, :5000, 0], np.arange(5000))
     np.testing.assert_array_equal(buffers.size, [5000, 0])
     for k in range(5000, 12000):
         buffers.add(mask, *transition(2, k))
-    assert buffers._data.shape[1] == 10000  # capped at the capacity
+    assert buffers.storage.shape[1] == 10000  # capped at the capacity
     np.testing.assert_array_equal(buffers.size, [10000, 0])
     # rows 0..1999 were overwritten by 10000..11999, the rest kept their order
-    np.testing.assert_array_equal(buffers._data[0, :2000, 0], np.arange(10000, 12000))
-    np.testing.assert_array_equal(buffers._data[0, 2000:, 0], np.arange(2000, 10000))
+    np.testing.assert_array_equal(buffers.storage[0, :2000, 0], np.arange(10000, 12000))
+    np.testing.assert_array_equal(buffers.storage[0, 2000:, 0], np.arange(2000, 10000))
 
 
 def test_small_capacity_allocates_only_capacity():
     buffers = ReplayBuffers(3, 10, 2, 1)
-    assert buffers._data.shape[1] == 10
+    assert buffers.storage.shape[1] == 10
 
 
 def test_per_learner_masks():
@@ -97,8 +97,8 @@ def test_per_learner_masks():
     np.testing.assert_array_equal(buffers.size, [3, 0, 3])
     np.testing.assert_array_equal(buffers.position, [3, 0, 3])
     # learner 0 stored steps 0, 1, 3 and learner 2 steps 0, 2, 3, each in its own rows
-    np.testing.assert_array_equal(buffers._data[0, :3, 0], [0.0, 1.0, 3.0])
-    np.testing.assert_array_equal(buffers._data[2, :3, 0], [2000.0, 2002.0, 2003.0])
+    np.testing.assert_array_equal(buffers.storage[0, :3, 0], [0.0, 1.0, 3.0])
+    np.testing.assert_array_equal(buffers.storage[2, :3, 0], [2000.0, 2002.0, 2003.0])
     # an empty learner samples zeros (the trainer masks it out); the others are unaffected by it
     batch = buffers.sample([np.random.default_rng(k) for k in range(3)], 64)
     np.testing.assert_array_equal(batch.s[1], 0.0)
@@ -141,3 +141,54 @@ def test_multi_dimensional_input_layout():
 def test_bad_capacity_rejected():
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffers(1, 0, 2, 1)
+
+
+class _OneAtATime:
+    """The reference: each transition written into its ring the moment it is added."""
+
+    def __init__(self, E, capacity, n, m):
+        self.capacity, self.n, self.m = capacity, n, m
+        self.data = np.zeros((E, capacity, 2 * n + m + 2), dtype=np.float32)
+        self.size = np.zeros(E, dtype=np.int64)
+        self.position = np.zeros(E, dtype=np.int64)
+
+    def add(self, mask, s, u, r, s_next, terminal):
+        for i in np.flatnonzero(mask):
+            self.data[i, self.position[i]] = np.concatenate([s[i], u[i], [r[i]], s_next[i], [terminal[i]]])
+            self.position[i] = (self.position[i] + 1) % self.capacity
+            self.size[i] = min(self.size[i] + 1, self.capacity)
+
+    def clear(self, learners):
+        self.size[learners] = 0
+        self.position[learners] = 0
+
+
+@pytest.mark.parametrize("capacity", [1, 3, 50, 64, 65, 200])
+def test_pending_steps_store_what_storing_each_at_once_stores(capacity):
+    # add() only keeps a step pending; whatever reads the buffers in between (sizes, samples,
+    # clears) finds exactly the rings of writing every transition at once, float32 rounding included
+    E, n, m = 4, 2, 1
+    rng = np.random.default_rng(capacity)
+    fast, reference = ReplayBuffers(E, capacity, n, m), _OneAtATime(E, capacity, n, m)
+    for step in range(300):
+        mask = rng.random(E) < 0.6
+        s, u = rng.normal(size=(E, n)), rng.normal(size=(E, m))
+        r, s_next, terminal = rng.normal(size=E), rng.normal(size=(E, n)), rng.random(E) < 0.3
+        fast.add(mask, s, u, r, s_next, terminal)
+        reference.add(mask, s, u, r, s_next, terminal)
+        event = rng.integers(0, 40)
+        if event == 0:
+            np.testing.assert_array_equal(fast.size, reference.size)
+        elif event == 1:
+            batch = fast.sample([np.random.default_rng(i) for i in range(E)], 8)
+            for i in range(E):
+                index = np.random.default_rng(i).integers(0, max(int(reference.size[i]), 1), 8)
+                np.testing.assert_array_equal(batch.s[i], reference.data[i, index, :n])
+        elif event == 2:
+            fast.clear([step % E])
+            reference.clear([step % E])
+    np.testing.assert_array_equal(fast.position, reference.position)
+    np.testing.assert_array_equal(fast.size, reference.size)
+    for i in range(E):
+        held = int(reference.size[i])
+        np.testing.assert_array_equal(fast.storage[i, :held], reference.data[i, :held])

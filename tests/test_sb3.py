@@ -141,3 +141,16 @@ def test_probes_in_pieces_are_the_probe_of_the_whole(kind, model_and_actors, tin
         for field in found._fields:
             assert np.array_equal(getattr(found, field), getattr(whole, field), equal_nan=True), field
     assert len(list((tmp_path / "two").glob("probe-*.npz"))) == 3      # pieces of 2, 2 and 1 learners
+
+
+def test_training_leaves_no_log_folder(tiny_config, tiny_task, tmp_path, monkeypatch):
+    # SB3's default logger makes an empty folder SB3-<date> in the temporary directory per learn()
+    import tempfile
+
+    from chaos_naf.ours.sb3 import train_learner
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    out = train_learner("TD3", "paper", tiny_config, tiny_task, seed=0, transitions=50, checkpoints=2)
+    assert out["checkpoint_steps"].tolist() == [25, 50]
+    assert [path.name for path in tmp_path.glob("SB3-*")] == []

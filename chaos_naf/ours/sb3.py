@@ -263,6 +263,7 @@ def train_learner(algorithm: str, settings: str, config, task, seed: int, transi
     and ``predict_error``, the largest difference between :meth:`SB3Actors.act` and SB3's own
     ``predict`` on an 11 x 11 grid over D' (a check of the adapter)."""
     import torch
+    from stable_baselines3.common.logger import Logger
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # tiny networks: more threads only contend
@@ -272,6 +273,8 @@ def train_learner(algorithm: str, settings: str, config, task, seed: int, transi
         m = task.system.input_dim
         model = _algorithm_class(algorithm)("MlpPolicy", env, seed=int(seed), verbose=0, device="cpu",
                                             **_materialise(sb3_settings(algorithm, settings, config), m))
+        # SB3's default logger makes a folder /tmp/SB3-<date> per learner and leaves it there
+        model.set_logger(Logger(folder=None, output_formats=[]))
         at = [int(round(transitions * (c + 1) / checkpoints)) for c in range(checkpoints)]
         callback = _checkpoint_callback(at)
         model.learn(total_timesteps=int(transitions), callback=callback, progress_bar=False)
