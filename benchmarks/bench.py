@@ -11,7 +11,8 @@ Figures, each measured in a fresh process whose ``chaos_naf`` is the tree being 
 1. uncontrolled map updates per second (``GumowskiMira.step`` on a chunk of 16384 states);
 2. one behaviour of Algorithm 1 for E = 1 and E = 100 learners (K = 10800), split into the training
    behaviour (``Learners.behaviour``: exploration, storage, updates) and the greedy evaluation that
-   follows it (``Learners.greedy_metrics`` from ``eval_starts`` starts per learner);
+   follows it (``Learners.greedy_metrics`` from ``eval_starts`` starts per learner), after an
+   untimed short behaviour of one learner that pays the process's one-time costs (lazy imports);
 3. the paper protocol: 100 learners x 60 behaviours (``--protocol M`` behaviours), wall time of the
    whole ``train``; this tree uses :func:`chaos_naf.runs.parallel.train_in_parallel` on every core
    it may use, an older revision its own ``train``;
@@ -29,6 +30,7 @@ advises; the protocol run (minutes) is measured once per side, in the first roun
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -88,6 +90,9 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
         learners.greedy_metrics(behaviour_config.eval_starts, [s.eval for s in learners.streams])
         return {"training_s": training, "evaluation_s": time.perf_counter() - started}
 
+    # Untimed warm-up: what a process pays once (lazy imports such as scipy.signal for the OU
+    # noise, about 1 s; torch's first autograd pass) is not part of a behaviour.
+    one_behaviour(dataclasses.replace(config, steps_per_behaviour=min(K, 500)), 1)
     for E in (1, 100):
         figures[f"behaviour_E{E}"] = one_behaviour(config, E)
     if protocol:

@@ -144,9 +144,10 @@ def actor_layers(model) -> list[np.ndarray]:
     ``tanh``, which SB3 scales to the action box (``u = mu_scale tanh(·)``). SAC's deterministic
     action is the tanh of its Gaussian's mean (its ``log_std`` head is not part of it)."""
     import torch
+    from stable_baselines3.sac.policies import Actor as SACActor
 
     actor = model.actor
-    if hasattr(actor, "latent_pi"):           # SAC: latent_pi (Linear, ReLU, ...) then mu (Linear)
+    if isinstance(actor, SACActor):           # SAC: latent_pi (Linear, ReLU, ...) then mu (Linear)
         linears = [m for m in actor.latent_pi if isinstance(m, torch.nn.Linear)] + [actor.mu]
     else:                                     # TD3: mu = (Linear, ReLU, ..., Linear, Tanh)
         linears = [m for m in actor.mu if isinstance(m, torch.nn.Linear)]

@@ -29,6 +29,7 @@ import json
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from ..ours.bank import ControllerBank, bank_over_starts
 from ..ours.bias_removal import FixedPointProbe, closed_loop_fixed_point
@@ -126,7 +127,7 @@ def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: i
         for start in range(0, network.n_learners, PROBE_PIECE):
             rows = range(start, min(start + PROBE_PIECE, network.n_learners))
             piece = network if len(rows) == network.n_learners else network.of_learners(rows)
-            weights = [p.detach().cpu().numpy() if hasattr(p, "detach") else np.asarray(p) for p in piece.params]
+            weights = [p.detach().cpu().numpy() if isinstance(p, torch.Tensor) else np.asarray(p) for p in piece.params]
             key = {"network": array_digest(weights + [np.asarray([piece.mu_scale])]),
                    "system": system_description(task.system),
                    "region": [list(task.region.low), list(task.region.high)], "probe": settings}

@@ -10,7 +10,10 @@ from typing import Callable
 
 import numpy as np
 
+from ..ours.sb3 import SB3Actors
+from ..paper.controller import Controller
 from ..paper.evaluation import grid_over_region
+from ..paper.network import NAFEnsemble
 from .outcomes import mean_confidence_interval
 
 __all__ = ["book_style", "BOOK_DPI", "TEXT_WIDTH_INCHES", "legend", "plot_attractor", "plot_region",
@@ -188,10 +191,10 @@ def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_
 
 def _control_values(controller: Callable | object, grid: np.ndarray, learner: int) -> np.ndarray:
     """The first input component of ``controller`` at transformed states ``grid`` (B, n), shape (B,)."""
-    if hasattr(controller, "policy"):  # a chaos_naf.controller.Controller: policy maps s to mu(s) - bias
+    if isinstance(controller, Controller):  # policy maps s to mu(s) - bias
         values = np.asarray(controller.policy(grid), dtype=float)
-    elif hasattr(controller, "act"):  # a NAFEnsemble: act maps (E, B, n) to (E, B, m)
-        E = getattr(controller, "n_learners", 1)
+    elif isinstance(controller, (NAFEnsemble, SB3Actors)):  # act maps (E, B, n) to (E, B, m)
+        E = controller.n_learners
         values = np.asarray(controller.act(np.broadcast_to(grid, (E, *grid.shape))), dtype=float)
         return values[learner, :, 0]
     else:
@@ -210,9 +213,9 @@ def plot_control_map(controller_or_function, region, points: int = 101, mark=Non
                      colorbar_label: str = "$u = \\mu(s)$"):
     """Fig. 8: the control input over D' as a colour map on a ``points`` × ``points`` grid.
 
-    ``controller_or_function`` is a :class:`~chaos_naf.controller.Controller` (its ``policy``, i.e.
-    ``mu(s) - bias``), a :class:`~chaos_naf.network.NAFEnsemble` (its ``act``; learner ``learner``
-    is drawn) or a function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
+    ``controller_or_function`` is a :class:`~chaos_naf.paper.controller.Controller` (its ``policy``,
+    i.e. ``mu(s) - bias``), a :class:`~chaos_naf.paper.network.NAFEnsemble` or
+    :class:`~chaos_naf.ours.sb3.SB3Actors` (its ``act``; learner ``learner`` is drawn) or a function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
     (A Controller *called* on states applies phi itself; here the grid is already in D'.) ``mark`` (transformed coordinates, e.g. the converged state of Fig. 7) gets a cross.
     The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). Returns the Figure.
     """
