@@ -152,3 +152,14 @@ def test_precise_from_the_reference_start_by_hand():
 
     with pytest.raises(ValueError, match="does not know its fixed points"):
         outcomes.precise_from_reference_start(final, Unknown())
+
+
+def test_plotting_imports_without_torch():
+    # drawing stored results needs no torch (1.4 s to import); the isinstance checks import it late
+    import subprocess
+    import sys
+
+    code = "import sys, chaos_naf.runs.plotting; print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"

@@ -10,10 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..ours.sb3 import SB3Actors
-from ..paper.controller import Controller
 from ..paper.evaluation import grid_over_region
-from ..paper.network import NAFEnsemble
 from .outcomes import mean_confidence_interval
 
 __all__ = ["book_style", "BOOK_DPI", "TEXT_WIDTH_INCHES", "legend", "plot_attractor", "plot_region",
@@ -191,6 +188,11 @@ def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_
 
 def _control_values(controller: Callable | object, grid: np.ndarray, learner: int) -> np.ndarray:
     """The first input component of ``controller`` at transformed states ``grid`` (B, n), shape (B,)."""
+    # imported here: they import torch, which drawing stored results does not need (1.4 s)
+    from ..ours.sb3 import SB3Actors
+    from ..paper.controller import Controller
+    from ..paper.network import NAFEnsemble
+
     if isinstance(controller, Controller):  # policy maps s to mu(s) - bias
         values = np.asarray(controller.policy(grid), dtype=float)
     elif isinstance(controller, (NAFEnsemble, SB3Actors)):  # act maps (E, B, n) to (E, B, m)
@@ -215,7 +217,8 @@ def plot_control_map(controller_or_function, region, points: int = 101, mark=Non
 
     ``controller_or_function`` is a :class:`~chaos_naf.paper.controller.Controller` (its ``policy``,
     i.e. ``mu(s) - bias``), a :class:`~chaos_naf.paper.network.NAFEnsemble` or
-    :class:`~chaos_naf.ours.sb3.SB3Actors` (its ``act``; learner ``learner`` is drawn) or a function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
+    :class:`~chaos_naf.ours.sb3.SB3Actors` (its ``act``; learner ``learner`` is drawn) or a
+    function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
     (A Controller *called* on states applies phi itself; here the grid is already in D'.) ``mark`` (transformed coordinates, e.g. the converged state of Fig. 7) gets a cross.
     The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). Returns the Figure.
     """
