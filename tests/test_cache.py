@@ -26,8 +26,8 @@ PACKAGE = Path(chaos_naf.__file__).resolve().parent
 
 def test_training_sources_are_both_method_wings_and_the_cache():
     wings = {p.relative_to(PACKAGE).as_posix() for wing in ("paper", "ours") for p in (PACKAGE / wing).glob("*.py")}
-    assert set(TRAINING_SOURCES) == (wings - {"ours/sb3.py"}) | {"runs/cache.py", "runs/parallel.py",
-                                                                 "runs/result_arrays.py"}
+    runs = {"runs/cache.py", "runs/parallel.py", "runs/provenance.py", "runs/result_arrays.py"}
+    assert set(TRAINING_SOURCES) == (wings - {"ours/sb3.py"}) | runs
 
 
 def test_training_runs_import_only_hashed_modules(tmp_path):

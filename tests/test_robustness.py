@@ -231,6 +231,20 @@ def test_relearn_stages_cache_and_stage_zero(tiny_runs, tmp_path):
     assert len(list(tmp_path.glob("relearn-*.npz"))) == 2
 
 
+def test_relearning_stages_evaluate_in_the_methods_precision(tiny_runs, tmp_path):
+    # a stage's controllers are the method's: float32 for the paper, the bias removal's
+    # probe_precision (float64 in the book) for it, from the cache as when computed
+    float64 = train(Config.for_method("bias-removal", **dict(TINY, probe_steps=300, self_check_runs=2,
+                                                             probe_precision="float64")), [0, 1], progress=False)
+    for result in (tiny_runs["paper"], tiny_runs["bias-removal"], float64):
+        expected = Controller.from_training(result, 0).precision
+        plant = drifted_map(result.task.system, 0.05, 0.05)
+        for cache_dir in (tmp_path, tmp_path, None):          # computed and stored, read, uncached
+            stages = cached_relearn(result, [0], plant, 1, seed_offset=1000, cache_dir=cache_dir)
+            assert [c.precision for s in stages for c in s.controllers] == [expected, expected]
+    assert Controller.from_training(float64, 0).precision == "float64"
+
+
 def test_each_relearning_stage_is_its_own_run_of_m_behaviours(tiny_runs):
     # The stages are snapshots of one continuing run; the oracle is the definition: the method run
     # for m behaviours from the trained weights (restarts and retraining off), bitwise.

@@ -42,7 +42,9 @@ class RelearningStage(NamedTuple):
     """The selected learners after ``behaviours`` behaviours of fine-tuning on the new plant."""
 
     behaviours: int
-    controllers: list          #: one :class:`~chaos_naf.controller.Controller` per selected learner
+    controllers: list          #: one :class:`~chaos_naf.controller.Controller` per selected learner,
+    #: in the precision of the method's trained controllers (``TrainingResult.controller_precision``:
+    #: the paper's float32, the bias removal's ``probe_precision``)
     region: BoxRegion          #: D re-estimated from the new plant's uncontrolled data
     fixed_point_estimates: np.ndarray | None   #: (E, n) closed-loop estimates (bias-removal), else None
     self_check_passed: np.ndarray | None       #: (E,) bias-removal's self-check, else None
@@ -57,11 +59,12 @@ def _digest_params(params: Sequence[torch.Tensor]) -> str:
 
 
 def _controllers(params: Sequence[np.ndarray], bias: np.ndarray | None, mu_scale: float,
-                 region: BoxRegion) -> list:
-    """One Controller per learner row of stacked weights (E, in, out) and biases (E, 1, out)."""
+                 region: BoxRegion, precision: str) -> list:
+    """One Controller per learner row of stacked weights (E, in, out) and biases (E, 1, out),
+    evaluating its policy in ``precision``."""
     n_learners = params[0].shape[0]
     return [Controller([p[i] if k % 2 == 0 else p[i].reshape(-1) for k, p in enumerate(params)], mu_scale,
-                       region, bias=None if bias is None else bias[i])
+                       region, bias=None if bias is None else bias[i], precision=precision)
             for i in range(n_learners)]
 
 
@@ -159,10 +162,13 @@ def _store(arrays: dict, m: int, stage: TrainingResult, seconds: float, region: 
         # the paper's TrainingResult has no records of the bias-removal method
         if getattr(stage, name, None) is not None:
             arrays[f"{m}/{name}"] = np.asarray(getattr(stage, name))
-    arrays[f"{m}/meta"] = np.array(json.dumps({"wall_time_s": seconds, "region": region.to_dict()}))
+    arrays[f"{m}/meta"] = np.array(json.dumps({"wall_time_s": seconds, "region": region.to_dict(),
+                                               "precision": stage.controller_precision}))
 
 
 def stages_from_arrays(arrays, mu_scale: float) -> list[RelearningStage]:
+    """The stages that :func:`relearn_arrays` stored in ``arrays``, each with its controllers (in
+    the precision recorded with the stage), region and the bias removal's records."""
     stages, m = [], 0
     while f"{m}/meta" in arrays:
         meta = json.loads(str(arrays[f"{m}/meta"]))
@@ -171,7 +177,8 @@ def stages_from_arrays(arrays, mu_scale: float) -> list[RelearningStage]:
         params = [np.asarray(arrays[f"{m}/param/{k}"]) for k in range(n_params)]
         optional = {name: np.asarray(arrays[f"{m}/{name}"]) if f"{m}/{name}" in arrays else None
                     for name in ("bias", "fixed_point_estimates", "self_check_passed")}
-        stages.append(RelearningStage(m, _controllers(params, optional["bias"], mu_scale, region), region,
+        controllers = _controllers(params, optional["bias"], mu_scale, region, meta["precision"])
+        stages.append(RelearningStage(m, controllers, region,
                                       optional["fixed_point_estimates"], optional["self_check_passed"],
                                       meta["wall_time_s"]))
         m += 1

@@ -31,7 +31,6 @@ import functools
 import hashlib
 import json
 import os
-import platform
 import sys
 import sysconfig
 import types
@@ -40,7 +39,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import scipy
 import torch
 
 from .. import __version__
@@ -53,14 +51,12 @@ from ..paper.systems import ControlledMap
 from ..paper.task import make_task
 from ..paper.validation import check_seeds
 from .parallel import train_in_parallel
+from .provenance import PACKAGE, library_versions, source_digest, wing_sources
 from .result_arrays import check_result_arrays, result_from_arrays, result_to_arrays
 
 __all__ = ["TRAINING_SOURCES", "CACHE_LOG", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
            "ENTRY_FORMAT"]
 
-_PACKAGE = Path(__file__).resolve().parent.parent
-
-#: The source files whose code a training run may execute: both method wings and this module.
 #: (kind, read from the cache?) of every cached_train and cached_relearn call of this process, in order
 #: (the book's chapters say how much of their work came from the cache).
 CACHE_LOG: list[tuple[str, bool]] = []
@@ -68,10 +64,10 @@ CACHE_LOG: list[tuple[str, bool]] = []
 #: Modules of the method wings that no NAF training run imports (another library's agents).
 NOT_TRAINING = ("ours/sb3.py",)
 
-TRAINING_SOURCES = tuple(sorted(p.relative_to(_PACKAGE).as_posix() for wing in ("paper", "ours")
-                                for p in (_PACKAGE / wing).glob("*.py")
-                                if p.relative_to(_PACKAGE).as_posix() not in NOT_TRAINING)) + (
-    "runs/cache.py", "runs/parallel.py", "runs/result_arrays.py")
+#: The source files whose code a training run may execute: both method wings and the modules of
+#: ``runs`` it goes through.
+TRAINING_SOURCES = wing_sources(excluding=NOT_TRAINING) + (
+    "runs/cache.py", "runs/parallel.py", "runs/provenance.py", "runs/result_arrays.py")
 
 #: Recorded in every entry; an entry of another format is computed again.
 ENTRY_FORMAT = "chaos_naf.cache/2"
@@ -86,25 +82,16 @@ class UncacheableSystem(ValueError):
     """A system whose code or state cannot be described for a cache key."""
 
 
-def _source_digest() -> str:
-    digest = hashlib.sha256()
-    for name in TRAINING_SOURCES:
-        digest.update(name.encode())
-        digest.update((_PACKAGE / name).read_bytes())
-    return digest.hexdigest()
-
-
-#: Digest of the package source as imported: the code that runs is the code that was imported,
-#: so an edit made while a process runs must not give its results the edited code's key.
-_SOURCE_DIGEST = _source_digest()
+#: Digest of the package source as imported (:func:`~chaos_naf.runs.provenance.source_digest`).
+_SOURCE_DIGEST = source_digest(TRAINING_SOURCES)
 
 #: The modules whose source :data:`_SOURCE_DIGEST` covers.
 _HASHED_MODULES = frozenset(("chaos_naf." + name[:-3].replace("/", ".")).removesuffix(".__init__")
                             for name in TRAINING_SOURCES)
 
-_LIBRARIES = {"python": platform.python_implementation() + " " + sys.version.split()[0],
-              "machine": platform.machine(), "numpy": np.__version__, "scipy": scipy.__version__,
-              "torch": torch.__version__}
+#: What a training run runs on besides the package: numpy, scipy (region clustering, the ODE
+#: solver, the OU filter) and torch, Python and the machine's architecture.
+_LIBRARIES = library_versions(("numpy", "scipy", "torch"))
 
 
 # ------------------------------------------------------------------------------- the description
@@ -138,7 +125,7 @@ def _module_kind(name: str | None) -> str:
     if module is None or not file:
         return "user"
     path = os.path.realpath(file)
-    if path.startswith(str(_PACKAGE) + os.sep):
+    if path.startswith(str(PACKAGE) + os.sep):
         return "package-unhashed"
     return "library" if _is_library_file(path) else "user"
 

@@ -22,14 +22,10 @@ counts it.
 """
 from __future__ import annotations
 
-import functools
 import hashlib
-import importlib.metadata
 import json
 import multiprocessing
 import pickle
-import platform
-import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
@@ -39,44 +35,19 @@ import numpy as np
 from .. import __version__
 from ..paper.files import write_npz_atomically
 from .cache import CACHE_LOG
+from .provenance import library_versions, source_digest, wing_sources
 
-__all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest", "source_digest",
+__all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest",
            "system_description", "made_by_package", "pickled_digest", "key_value"]
-
-_PACKAGE = Path(__file__).resolve().parent.parent
 
 #: The modules of both method wings (``chaos_naf/paper``, ``chaos_naf/ours``), package-relative:
 #: every key covers their source.
-METHOD_SOURCES = tuple(sorted(p.relative_to(_PACKAGE).as_posix() for wing in ("paper", "ours")
-                              for p in (_PACKAGE / wing).glob("*.py")))
-
-
-@functools.lru_cache(maxsize=None)
-def source_digest(names: tuple[str, ...]) -> str:
-    """sha256 over the names and bytes of the package modules ``names`` (package-relative paths),
-    read once per process, as the modules themselves are imported once."""
-    digest = hashlib.sha256()
-    for name in names:
-        digest.update(name.encode())
-        digest.update((_PACKAGE / name).read_bytes())
-    return digest.hexdigest()
-
+METHOD_SOURCES = wing_sources()
 
 _METHOD_DIGEST = source_digest(METHOD_SOURCES)
 
-
-def _versions() -> dict:
-    versions = {"chaos_naf": __version__, "python": platform.python_implementation() + " " + sys.version.split()[0],
-                "machine": platform.machine()}
-    for name in ("numpy", "scipy", "torch", "gymnasium", "stable-baselines3"):
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = None
-    return versions
-
-
-_VERSIONS = _versions()
+_VERSIONS = {"chaos_naf": __version__,
+             **library_versions(("numpy", "scipy", "torch", "gymnasium", "stable-baselines3"))}
 
 
 def array_digest(arrays) -> str:
