@@ -9,9 +9,10 @@ The key (:func:`cache_key`) hashes everything a training run executes or reads:
   and the state of the instance (every attribute, a wrapped plant such as ``Rescaled``'s included);
   classes of the package are named, since their source is in the next item;
 * the source of every module of the method wings (``chaos_naf/paper``, ``chaos_naf/ours``) and of
-  this file, as imported;
+  the modules of ``runs`` a training goes through (:data:`TRAINING_SOURCES`), as imported;
 * the versions of Python, numpy, scipy (region clustering, the ODE solver, the OU filter) and torch,
-  and the machine's architecture.
+  and the machine's architecture (both from :mod:`chaos_naf.runs.provenance`, which
+  :mod:`chaos_naf.runs.memo` uses too).
 
 A system that cannot be described (an attribute of a kind the description does not know, such as
 an open file) is trained without the cache, with one :class:`CacheWarning`.
