@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..paper.systems import ControlledMap
+from ..paper.systems import CompiledForm, ControlledMap
 from ..paper.validation import check_finite
 
 __all__ = ["Henon", "Logistic", "Rescaled"]
@@ -69,6 +69,9 @@ class Henon(ControlledMap):
     def parameters(self) -> dict:
         return {"a": self.a, "b": self.b, "input_gain": self.input_gain}
 
+    def compiled_form(self) -> CompiledForm | None:
+        return CompiledForm("henon", (self.a, self.b, self.input_gain)) if self._defines_step(Henon) else None
+
 
 class Logistic(ControlledMap):
     """The controlled logistic map (May 1976), a one-dimensional plant:
@@ -111,6 +114,9 @@ class Logistic(ControlledMap):
     def parameters(self) -> dict:
         return {"r": self.r, "input_gain": self.input_gain}
 
+    def compiled_form(self) -> CompiledForm | None:
+        return CompiledForm("logistic", (self.r, self.input_gain)) if self._defines_step(Logistic) else None
+
 
 class Rescaled(ControlledMap):
     """Ours: a plant whose state is measured in other units, ``z = (x - center) / scale``:
@@ -145,6 +151,13 @@ class Rescaled(ControlledMap):
 
     def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self.from_plant(self.plant.step(self.to_plant(x), u))
+
+    def compiled_form(self) -> CompiledForm | None:
+        """The plant's form in these units (None where the plant has none, or is rescaled itself)."""
+        form = self.plant.compiled_form() if self._defines_step(Rescaled) else None
+        if form is None or form.center is not None:
+            return None
+        return CompiledForm(form.kind, form.params, tuple(self.center.tolist()), self.scale)
 
     def true_fixed_points(self) -> np.ndarray:
         """Ground truth for checking only: the plant's fixed points in the rescaled units."""

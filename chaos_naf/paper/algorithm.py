@@ -28,7 +28,8 @@ from .task import Task, make_task
 from .validation import check_integer
 
 __all__ = ["LearnerStreams", "BatchedAdam", "flatten", "flat_views", "flat_width", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
-           "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes", "torch_threads_for"]
+           "make_learners", "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes",
+           "torch_threads_for"]
 
 #: Per-behaviour records, each an array of shape (M, E).
 HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
@@ -160,7 +161,11 @@ class TrainingResult:
 
 class Learners:
     """The state of E learners that Algorithm 1 updates: networks, targets, optimiser, buffers, and
-    the seed each learner's streams come from (``seeds``, changed by :meth:`restart`)."""
+    the seed each learner's streams come from (``seeds``, changed by :meth:`restart`). This is the
+    reference engine, torch; :class:`~chaos_naf.paper.compiled.CompiledLearners` is the compiled
+    one, with the same interface (:func:`make_learners` chooses)."""
+
+    engine = "reference"
 
     def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
         self.config, self.task, self.streams = config, task, list(streams)
@@ -266,6 +271,18 @@ class Learners:
         metrics = greedy_metrics(self.config, self.task, self.network.act, generators, count, with_paper_start)
         metrics.update(value_extremes(self.network, self.task.region, self.config.eval_grid))
         return metrics
+
+
+def make_learners(config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
+    """The learners of a training on the engine :func:`~chaos_naf.paper.compiled.resolve_engine`
+    picks for ``config.engine`` and the task's plant (the line saying why, where it is not the
+    one asked for, goes to the ``chaos_naf`` logger)."""
+    from .compiled import LOGGER, CompiledLearners, resolve_engine
+
+    engine, why = resolve_engine(config, task.system)
+    if why is not None:
+        LOGGER.info(why)
+    return CompiledLearners(config, task, streams) if engine == "compiled" else Learners(config, task, streams)
 
 
 def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: int,
@@ -425,7 +442,7 @@ def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], 
                     evaluations: Callable[[Learners], Evaluations]) -> TrainingResult:
     started = time.perf_counter()
     seeds = [s.seed for s in streams]
-    learners = Learners(config, task, streams)                              # lines 1–3
+    learners = make_learners(config, task, streams)                         # lines 1–3
     if initial_params is not None:
         learners.warm_start(initial_params)
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}

@@ -13,7 +13,10 @@ import numpy as np
 
 from .validation import check_integer, check_number
 
-__all__ = ["AlgorithmConfig", "ConfigError", "checked_init", "physical_memory_bytes"]
+__all__ = ["AlgorithmConfig", "ConfigError", "ENGINES", "checked_init", "physical_memory_bytes"]
+
+#: What may compute Algorithm 1 (``AlgorithmConfig.engine``).
+ENGINES = ("compiled", "reference")
 
 
 class ConfigError(ValueError, TypeError):
@@ -163,6 +166,14 @@ class AlgorithmConfig:
 
     device: str = "cpu"
     """torch device of the learners' networks: "cpu", or "cuda" when torch sees a GPU."""
+    engine: str = "compiled"
+    """Not in the paper: what computes Algorithm 1. "compiled" (:mod:`chaos_naf.paper.compiled`: a
+    whole behaviour and the greedy evaluation in numba, the learners on every core) for the maps
+    the package ships, on the CPU; "reference" (:mod:`chaos_naf.paper.algorithm`: the readable
+    torch implementation the compiled one is checked against). The same algorithm with other
+    rounding, so other trajectories of the chaotic map: equivalent in distribution, not bitwise
+    (``benchmarks/equivalence.py``). A plant or device the compiled engine cannot run trains on the
+    reference engine, and the run says so in one line."""
 
     def __post_init__(self):
         self._normalise()
@@ -229,6 +240,8 @@ class AlgorithmConfig:
                             f"init_low <= init_high; got {self.init_low!r} and {self.init_high!r}")
         if self.td_target_clip is not None:
             check(check_number, "td_target_clip", self.td_target_clip)
+        if not isinstance(self.engine, str) or self.engine not in ENGINES:
+            problems.append(f"engine must be one of {', '.join(ENGINES)}; got {self.engine!r}")
         if not isinstance(self.device, str) or not self.device.strip():
             problems.append(f"device must be a torch device name such as 'cpu' or 'cuda'; got {self.device!r}")
         elif self.device != "cpu":
@@ -311,6 +324,8 @@ class AlgorithmConfig:
         if not isinstance(data, Mapping):
             raise ConfigError(f"a Config is read from a dict of its fields; got {type(data).__name__}")
         data = dict(data)
+        if data and "engine" not in data:     # written before the compiled engine: the reference's run
+            data["engine"] = "reference"
         if data.get("p") == "inf":
             data["p"] = np.inf
         for name in cls.TUPLE_FIELDS:

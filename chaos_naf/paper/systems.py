@@ -8,12 +8,23 @@ truth for checking results in tests and in the book, and is never read by the me
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import NamedTuple
 
 import numpy as np
 
 from .validation import as_batch, check_finite
 
-__all__ = ["ControlledMap", "GumowskiMira"]
+__all__ = ["ControlledMap", "CompiledForm", "GumowskiMira"]
+
+
+class CompiledForm(NamedTuple):
+    """How the compiled engine steps a map (:mod:`chaos_naf.paper.kernels`): one of the map kinds it
+    knows and their parameters, optionally measured in units ``z = (x - center) / scale``."""
+
+    kind: str                     #: "gumowski-mira", "henon" or "logistic"
+    params: tuple                 #: the kind's parameters, in the kernel's order
+    center: tuple | None = None   #: with ``scale``: the state is ``z``, the plant sees ``center + scale z``
+    scale: float = 1.0
 
 
 class ControlledMap(ABC):
@@ -60,6 +71,16 @@ class ControlledMap(ABC):
     def parameters(self) -> dict:
         """The map's parameters, for metadata files."""
         return {}
+
+    def compiled_form(self) -> CompiledForm | None:
+        """The map as the compiled engine steps it, or None (the default): a map it does not know
+        trains on the reference engine. A map that answers must step exactly as its ``_step``."""
+        return None
+
+    def _defines_step(self, cls) -> bool:
+        """Whether this object's ``_step`` is ``cls``'s own (a subclass with other dynamics is not
+        the map ``cls`` compiles)."""
+        return type(self)._step is cls._step
 
 
 class GumowskiMira(ControlledMap):
@@ -148,3 +169,8 @@ class GumowskiMira(ControlledMap):
 
     def parameters(self) -> dict:
         return {"b": self.b, "eta": self.eta, "input_gain": self.input_gain}
+
+    def compiled_form(self) -> CompiledForm | None:
+        if not self._defines_step(GumowskiMira):
+            return None
+        return CompiledForm("gumowski-mira", (self.b, self.eta, self.input_gain))

@@ -1,0 +1,675 @@
+"""Algorithm 1 compiled: the numerical kernels of the compiled engine (:mod:`chaos_naf.paper.compiled`).
+
+The same algorithm as :mod:`chaos_naf.paper.algorithm` (the readable torch reference): the NAF
+network of Fig. 3 and its gradient written out by hand, Adam, the soft target update of Eq. (13),
+a whole behaviour of Algorithm 1 (lines 6–29: acting, the plant, phi, the reward of Eq. 6, the
+replay buffer, the updates every k_p steps) and the greedy closed loop of the evaluation, all in
+numba, with no Python per step.
+
+Learners are independent, so every kernel that takes E learners runs them in parallel
+(``numba.prange``), each on its own arrays: a learner's numbers do not depend on which learners
+share the call or on the number of threads.
+
+Layouts. A learner's weights are one flat vector of P entries in the order of
+:attr:`~chaos_naf.paper.network.NAFEnsemble.params` (``W0`` (in, out) row by row, ``b0`` (out),
+``W1``, ``b1``, ...), described by ``layout`` (L, 4): per layer the offsets of W and b, fan-in and
+fan-out. Activations are kept batch-major, ``acts[l, b, :]``. The products are written as loops
+whose innermost index runs over contiguous memory and carries no reduction (a row of ``W`` for the
+forward pass and the weight gradient, a row of ``W^T`` for the input gradient), so that LLVM
+vectorises them without reordering any sum: float32 throughout, as the reference network.
+
+Plants. The maps the package ships are compiled here (``plant_step``: a kind and its parameters,
+optionally in rescaled units); any other plant runs through the reference engine.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("NUMBA_SLP_VECTORIZE", "1")      # the vectoriser for the small dense layers
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")  # no OpenMP: it would change torch's threads
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
+
+__all__ = ["GUMOWSKI_MIRA", "HENON", "LOGISTIC", "HP_NAMES", "forward", "learner_update", "updates",
+           "behaviours", "greedy_loops", "heads", "plant_steps"]
+
+#: Plant kinds of :func:`plant_step`.
+GUMOWSKI_MIRA, HENON, LOGISTIC = 0, 1, 2
+
+#: The hyper-parameters a kernel reads from ``hp`` (an array of the network's dtype), in order.
+HP_NAMES = ("gamma", "td_target_clip", "mu_scale", "learning_rate", "beta1", "beta2", "adam_eps", "beta",
+            "one_minus_beta1", "one_minus_beta2", "one_minus_beta")
+
+
+# ------------------------------------------------------------------------------------------ plants
+@njit(cache=True, inline="always")
+def _gm_f1(x, eta, c):
+    return eta * x + c - c / (1.0 + x * x)
+
+
+@njit(cache=True)
+def _plant_raw(kind, params, x, u, out):
+    if kind == GUMOWSKI_MIRA:
+        b, eta, g = params[0], params[1], params[2]
+        c = 2.0 * (1.0 - eta)
+        xk, yk = x[0], x[1]
+        x_next = yk * (1.0 + b - 0.05 * b * yk * yk) + _gm_f1(xk, eta, c) + g * u[0]
+        out[0] = x_next
+        out[1] = _gm_f1(x_next, eta, c) - xk
+    elif kind == HENON:
+        a, b, g = params[0], params[1], params[2]
+        xk, yk = x[0], x[1]
+        out[0] = 1.0 - a * xk * xk + yk + g * u[0]
+        out[1] = b * xk
+    else:  # LOGISTIC
+        r, g = params[0], params[1]
+        out[0] = r * x[0] * (1.0 - x[0]) + g * u[0]
+
+
+@njit(cache=True)
+def plant_step(kind, params, rescaled, center, scale, x, u, out, work):
+    """``out = F(x, u)`` for one state; with ``rescaled``, in units ``z = (x - center) / scale``."""
+    if not rescaled:
+        _plant_raw(kind, params, x, u, out)
+        return
+    n = x.shape[0]
+    for i in range(n):
+        work[i] = center[i] + scale * x[i]
+    _plant_raw(kind, params, work, u, out)
+    for i in range(n):
+        out[i] = (out[i] - center[i]) / scale
+
+
+@njit(cache=True, parallel=True)
+def plant_steps(kind, params, rescaled, center, scale, x, u):
+    """The plant for N states at once (the test against the numpy maps)."""
+    N, n = x.shape
+    out = np.empty_like(x)
+    for i in prange(N):
+        work = np.empty(n)
+        plant_step(kind, params, rescaled, center, scale, x[i], u[i], out[i], work)
+    return out
+
+
+# ------------------------------------------------------------------------------- dense products
+# The three products of a layer (forward, weight gradient, input gradient) are all of one shape:
+# ``out[j] = init[j] + sum_r S[r] V[r, offset + j]``, each output summed in the order of r, and
+# each comes in pairs of rows that share V (two states, two inputs, two weight rows). Written with
+# scalar accumulators, 32 per row and two rows at a time, which the SLP vectoriser packs into eight
+# vector registers: eight independent chains hide the adder's latency, and no sum is reordered.
+@njit(cache=True, inline="always")
+def _relu(value, relu):
+    """ReLU where ``relu`` (a select: NaN stays NaN, as torch's)."""
+    return 0 if relu and value < 0 else value
+
+
+@njit(cache=True, inline="always")
+def _sum32x2(S, S2, V, offset, count, init, init2, out, out2):
+    a0, a1, a2, a3, a4, a5, a6, a7 = init[0], init[1], init[2], init[3], init[4], init[5], init[6], init[7]
+    a8, a9, a10, a11, a12, a13, a14, a15 = init[8], init[9], init[10], init[11], init[12], init[13], init[14], init[15]
+    a16, a17, a18, a19, a20, a21, a22, a23 = init[16], init[17], init[18], init[19], init[20], init[21], init[22], init[23]
+    a24, a25, a26, a27, a28, a29, a30, a31 = init[24], init[25], init[26], init[27], init[28], init[29], init[30], init[31]
+    c0, c1, c2, c3, c4, c5, c6, c7 = init2[0], init2[1], init2[2], init2[3], init2[4], init2[5], init2[6], init2[7]
+    c8, c9, c10, c11, c12, c13, c14, c15 = init2[8], init2[9], init2[10], init2[11], init2[12], init2[13], init2[14], init2[15]
+    c16, c17, c18, c19, c20, c21, c22, c23 = init2[16], init2[17], init2[18], init2[19], init2[20], init2[21], init2[22], init2[23]
+    c24, c25, c26, c27, c28, c29, c30, c31 = init2[24], init2[25], init2[26], init2[27], init2[28], init2[29], init2[30], init2[31]
+    for r in range(count):
+        s = S[r]
+        s2 = S2[r]
+        v = V[r]
+        a0 += s * v[offset + 0]; a1 += s * v[offset + 1]; a2 += s * v[offset + 2]; a3 += s * v[offset + 3]
+        a4 += s * v[offset + 4]; a5 += s * v[offset + 5]; a6 += s * v[offset + 6]; a7 += s * v[offset + 7]
+        a8 += s * v[offset + 8]; a9 += s * v[offset + 9]; a10 += s * v[offset + 10]; a11 += s * v[offset + 11]
+        a12 += s * v[offset + 12]; a13 += s * v[offset + 13]; a14 += s * v[offset + 14]; a15 += s * v[offset + 15]
+        a16 += s * v[offset + 16]; a17 += s * v[offset + 17]; a18 += s * v[offset + 18]; a19 += s * v[offset + 19]
+        a20 += s * v[offset + 20]; a21 += s * v[offset + 21]; a22 += s * v[offset + 22]; a23 += s * v[offset + 23]
+        a24 += s * v[offset + 24]; a25 += s * v[offset + 25]; a26 += s * v[offset + 26]; a27 += s * v[offset + 27]
+        a28 += s * v[offset + 28]; a29 += s * v[offset + 29]; a30 += s * v[offset + 30]; a31 += s * v[offset + 31]
+        c0 += s2 * v[offset + 0]; c1 += s2 * v[offset + 1]; c2 += s2 * v[offset + 2]; c3 += s2 * v[offset + 3]
+        c4 += s2 * v[offset + 4]; c5 += s2 * v[offset + 5]; c6 += s2 * v[offset + 6]; c7 += s2 * v[offset + 7]
+        c8 += s2 * v[offset + 8]; c9 += s2 * v[offset + 9]; c10 += s2 * v[offset + 10]; c11 += s2 * v[offset + 11]
+        c12 += s2 * v[offset + 12]; c13 += s2 * v[offset + 13]; c14 += s2 * v[offset + 14]; c15 += s2 * v[offset + 15]
+        c16 += s2 * v[offset + 16]; c17 += s2 * v[offset + 17]; c18 += s2 * v[offset + 18]; c19 += s2 * v[offset + 19]
+        c20 += s2 * v[offset + 20]; c21 += s2 * v[offset + 21]; c22 += s2 * v[offset + 22]; c23 += s2 * v[offset + 23]
+        c24 += s2 * v[offset + 24]; c25 += s2 * v[offset + 25]; c26 += s2 * v[offset + 26]; c27 += s2 * v[offset + 27]
+        c28 += s2 * v[offset + 28]; c29 += s2 * v[offset + 29]; c30 += s2 * v[offset + 30]; c31 += s2 * v[offset + 31]
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = a0, a1, a2, a3, a4, a5, a6, a7
+    out[8], out[9], out[10], out[11], out[12], out[13], out[14], out[15] = a8, a9, a10, a11, a12, a13, a14, a15
+    out[16], out[17], out[18], out[19], out[20], out[21], out[22], out[23] = a16, a17, a18, a19, a20, a21, a22, a23
+    out[24], out[25], out[26], out[27], out[28], out[29], out[30], out[31] = a24, a25, a26, a27, a28, a29, a30, a31
+    out2[0], out2[1], out2[2], out2[3], out2[4], out2[5], out2[6], out2[7] = c0, c1, c2, c3, c4, c5, c6, c7
+    out2[8], out2[9], out2[10], out2[11], out2[12], out2[13], out2[14], out2[15] = c8, c9, c10, c11, c12, c13, c14, c15
+    out2[16], out2[17], out2[18], out2[19], out2[20], out2[21], out2[22], out2[23] = c16, c17, c18, c19, c20, c21, c22, c23
+    out2[24], out2[25], out2[26], out2[27], out2[28], out2[29], out2[30], out2[31] = c24, c25, c26, c27, c28, c29, c30, c31
+
+
+@njit(cache=True, inline="always")
+def _sums2(S, S2, V, count, init, init2, out, out2, width):
+    """``out[j] = init[j] + sum_{r < count} S[r] V[r, j]`` for ``j < width``, and the same for
+    ``S2``: blocks of 32 outputs in :func:`_sum32x2`, the rest one at a time. The two rows may be
+    one (an odd row is computed twice, written twice with the same numbers: init is read first)."""
+    j = 0
+    while j + 32 <= width:
+        _sum32x2(S, S2, V, j, count, init[j:j + 32], init2[j:j + 32], out[j:j + 32], out2[j:j + 32])
+        j += 32
+    while j < width:
+        acc, acc2 = init[j], init2[j]
+        for r in range(count):
+            acc += S[r] * V[r, j]
+            acc2 += S2[r] * V[r, j]
+        out[j], out2[j] = acc, acc2
+        j += 1
+
+
+@njit(cache=True, inline="always")
+def _transpose(W, fan_in, fan_out, wt):
+    """``W^T`` (fan_out, fan_in) in the scratch ``wt``."""
+    WT = wt[:fan_out * fan_in].reshape((fan_out, fan_in))
+    for k in range(fan_in):
+        for o in range(fan_out):
+            WT[o, k] = W[k, o]
+    return WT
+
+
+@njit(cache=True, inline="always")
+def _sum4x4(X0, X1, X2, X3, V, count, init, out0, out1, out2, out3):
+    """Four rows of four outputs: ``out_i[j] = init[j] + sum_r X_i[r] V[r, j]`` (V four wide)."""
+    a0, a1, a2, a3 = init[0], init[1], init[2], init[3]
+    c0, c1, c2, c3 = init[0], init[1], init[2], init[3]
+    e0, e1, e2, e3 = init[0], init[1], init[2], init[3]
+    g0, g1, g2, g3 = init[0], init[1], init[2], init[3]
+    for r in range(count):
+        v = V[r]
+        s, s1, s2, s3 = X0[r], X1[r], X2[r], X3[r]
+        a0 += s * v[0]; a1 += s * v[1]; a2 += s * v[2]; a3 += s * v[3]
+        c0 += s1 * v[0]; c1 += s1 * v[1]; c2 += s1 * v[2]; c3 += s1 * v[3]
+        e0 += s2 * v[0]; e1 += s2 * v[1]; e2 += s2 * v[2]; e3 += s2 * v[3]
+        g0 += s3 * v[0]; g1 += s3 * v[1]; g2 += s3 * v[2]; g3 += s3 * v[3]
+    out0[0], out0[1], out0[2], out0[3] = a0, a1, a2, a3
+    out1[0], out1[1], out1[2], out1[3] = c0, c1, c2, c3
+    out2[0], out2[1], out2[2], out2[3] = e0, e1, e2, e3
+    out3[0], out3[1], out3[2], out3[3] = g0, g1, g2, g3
+
+
+@njit(cache=True)
+def _narrow_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
+    """:func:`_dense_rows` for at most four outputs (the heads): W and the bias padded to four
+    columns (in ``wt``), four rows at a time in four chains of four lanes."""
+    W4 = wt[:fan_in * 4].reshape((fan_in, 4))
+    bias4 = wt[fan_in * 4:fan_in * 4 + 4]
+    for o in range(4):
+        bias4[o] = bias[o] if o < fan_out else 0
+        for k in range(fan_in):
+            W4[k, o] = W[k, o] if o < fan_out else 0
+    y4 = wt[fan_in * 4 + 4:fan_in * 4 + 20].reshape((4, 4))
+    b = 0
+    while b < count:
+        rows = min(4, count - b)
+        last = b + rows - 1
+        _sum4x4(h_in[b], h_in[min(b + 1, last)], h_in[min(b + 2, last)], h_in[last], W4, fan_in, bias4,
+                y4[0], y4[1], y4[2], y4[3])
+        for i in range(rows):
+            y = h_out[b + i]
+            for o in range(fan_out):
+                value = y4[i, o]
+                y[o] = 0 if relu and value < 0 else value
+        b += 4
+
+
+@njit(cache=True)
+def _dense_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
+    """``h_out[b] = bias + h_in[b] @ W`` for the first ``count`` rows (ReLU with ``relu``). Each
+    output is summed in the order of the inputs: a layer with few inputs adds them row by row over
+    all outputs at once, a wide one sums eight outputs at a time (two rows together), and one of at
+    most four outputs (the heads) four rows at a time (:func:`_narrow_rows`)."""
+    if fan_out <= 4:
+        _narrow_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt)
+        return
+    if fan_in <= 4:
+        for b in range(count):
+            x, y = h_in[b], h_out[b]
+            x0, w = x[0], W[0]
+            for o in range(fan_out):
+                y[o] = bias[o] + x0 * w[o]
+            for k in range(1, fan_in):
+                xk, w = x[k], W[k]
+                for o in range(fan_out):
+                    y[o] += xk * w[o]
+        if relu:
+            for b in range(count):
+                y = h_out[b]
+                for j in range(fan_out):
+                    y[j] = _relu(y[j], True)
+        return
+    for b in range(0, count, 2):
+        b2 = min(b + 1, count - 1)
+        _sums2(h_in[b], h_in[b2], W, fan_in, bias, bias, h_out[b], h_out[b2], fan_out)
+    if relu:
+        for b in range(count):
+            y = h_out[b]
+            for j in range(fan_out):
+                y[j] = _relu(y[j], True)
+
+
+@njit(cache=True)
+def _weight_gradient(h_in, d_out, gW, gb, count, fan_in, fan_out, wt):
+    """``gW += h_in[:count]^T d_out[:count]`` and ``gb += sum_b d_out[b]`` (sums in row order). For
+    fewer than eight outputs the sums run along the inputs instead (``gW^T`` made in ``wt``)."""
+    if fan_out >= 8:
+        for k in range(0, fan_in, 2):
+            k2 = min(k + 1, fan_in - 1)
+            _sums2(h_in[:, k], h_in[:, k2], d_out, count, gW[k], gW[k2], gW[k], gW[k2], fan_out)
+    else:
+        GT = wt[:fan_out * fan_in].reshape((fan_out, fan_in))
+        for o in range(fan_out):
+            for k in range(fan_in):
+                GT[o, k] = gW[k, o]
+        for o in range(0, fan_out, 2):
+            o2 = min(o + 1, fan_out - 1)
+            _sums2(d_out[:, o], d_out[:, o2], h_in, count, GT[o], GT[o2], GT[o], GT[o2], fan_in)
+        for k in range(fan_in):
+            for o in range(fan_out):
+                gW[k, o] = GT[o, k]
+    for b in range(count):
+        d = d_out[b]
+        for o in range(fan_out):
+            gb[o] += d[o]
+
+
+@njit(cache=True)
+def _input_gradient(d_out, WT, h_in, d_in, count, fan_in, fan_out, zeros):
+    """``d_in[b] = (d_out[b] @ W^T) * (h_in[b] > 0)`` (the ReLU's gradient), ``WT`` = W^T (out, in)."""
+    for b in range(0, count, 2):
+        b2 = min(b + 1, count - 1)
+        _sums2(d_out[b], d_out[b2], WT, fan_out, zeros, zeros, d_in[b], d_in[b2], fan_in)
+    for b in range(count):
+        y = d_in[b]
+        x = h_in[b]
+        for j in range(fan_in):
+            y[j] = 0 if x[j] <= 0 else y[j]
+
+
+# ----------------------------------------------------------------------------------------- network
+@njit(cache=True)
+def forward(theta, layout, acts, count, wt):
+    """The trunk and output layer for the first ``count`` rows of ``acts[0]``: ``acts[l + 1]`` holds
+    layer l's output (ReLU but after the last layer); ``acts[L]`` the pre-activation heads."""
+    L = layout.shape[0]
+    for layer in range(L):
+        w0, b0, fan_in, fan_out = layout[layer, 0], layout[layer, 1], layout[layer, 2], layout[layer, 3]
+        W = theta[w0:w0 + fan_in * fan_out].reshape((fan_in, fan_out))
+        bias = theta[b0:b0 + fan_out]
+        _dense_rows(acts[layer], W, bias, acts[layer + 1], count, fan_in, fan_out, layer < L - 1, wt)
+    return acts[L]
+
+
+@njit(cache=True)
+def _policy_into(out, count, m, mu_scale, u, u_row0):
+    """``u[u_row0 + b, j] = mu_scale tanh(out[b, 1 + j])`` in the network's precision, as float64."""
+    for b in range(count):
+        for j in range(m):
+            u[u_row0 + b, j] = mu_scale * math.tanh(out[b, 1 + j])
+
+
+@njit(cache=True)
+def learner_update(theta, target, adam_m, adam_v, step, layout, m, S, U, R, S_next, terminal, hp, hp64, clip_on,
+                   work):
+    """Lines 11–14 for one learner on one minibatch: the TD targets with the target network (line 12,
+    ``V(s_out) = 0``), the gradient of the mean squared TD error (line 13, by hand), an Adam step and
+    the soft update of the target (Eq. 13). ``step`` (1,) float64 is Adam's step count.
+    ``hp`` holds :data:`HP_NAMES` in the network's dtype, ``hp64`` Adam's betas in float64 (for
+    its bias corrections, as the reference computes them). ``work`` holds the scratch arrays
+    (:func:`update_work`). Returns the TD loss before the step."""
+    acts, acts_next, d_a, d_b, grad, wt, small, zeros = work
+    B, n = S.shape
+    L = layout.shape[0]
+    gamma, clip, mu_scale = hp[0], hp[1], hp[2]
+    for b in range(B):
+        for i in range(n):
+            acts[0, b, i] = S[b, i]
+            acts_next[0, b, i] = S_next[b, i]
+    out_next = forward(target, layout, acts_next, B, wt)
+    out = forward(theta, layout, acts, B, wt)
+    O = layout[L - 1, 3]
+    loss = 0.0
+    d_out = d_a
+    two_over_b = 2.0 / B
+    for b in range(B):
+        value_next = out_next[b, 0]
+        if terminal[b]:
+            value_next = 0.0
+        t = R[b] + gamma * value_next
+        if clip_on and t > clip:
+            t = clip
+        # A = -1/2 |P_L^T (u - mu)|^2, P_L lower triangular (row-major entries), exp on the diagonal.
+        # small: z at 1.., dA/dz at 1 + m.., tanh at 1 + 2m.., u - mu at 1 + 3m.., P_L at 1 + 4m..
+        for o in range(O):
+            d_out[b, o] = 0.0
+        for r in range(m):
+            tanh_r = math.tanh(out[b, 1 + r])
+            small[1 + 2 * m + r] = tanh_r
+            small[1 + 3 * m + r] = U[b, r] - mu_scale * tanh_r
+            for c in range(r + 1):
+                index = r * (r + 1) // 2 + c
+                e = out[b, 1 + m + index]
+                small[1 + 4 * m + index] = math.exp(e) if r == c else e
+        advantage = 0.0
+        for c in range(m):               # z_c = sum_{r >= c} L_rc d_r
+            z = 0.0
+            for r in range(c, m):
+                z += small[1 + 4 * m + r * (r + 1) // 2 + c] * small[1 + 3 * m + r]
+            small[1 + c] = z
+            advantage += z * z
+        q = out[b, 0] - 0.5 * advantage
+        error = q - t
+        loss += error * error
+        dq = two_over_b * error
+        d_out[b, 0] = dq
+        for c in range(m):               # dA/dz_c = -z_c
+            small[1 + m + c] = -small[1 + c] * dq
+        for r in range(m):
+            d_r = small[1 + 3 * m + r]
+            dd = 0.0
+            for c in range(r + 1):
+                index = r * (r + 1) // 2 + c
+                l_rc = small[1 + 4 * m + index]
+                dz = small[1 + m + c]
+                d_l = dz * d_r
+                d_out[b, 1 + m + index] = d_l * l_rc if r == c else d_l
+                dd += l_rc * dz
+            tanh_r = small[1 + 2 * m + r]
+            d_out[b, 1 + r] = -dd * mu_scale * (1.0 - tanh_r * tanh_r)
+    # the gradient, layer by layer from the top
+    for p in range(grad.shape[0]):
+        grad[p] = 0.0
+    d_cur, d_prev = d_a, d_b
+    for layer in range(L - 1, -1, -1):
+        w0, b0, fan_in, fan_out = layout[layer, 0], layout[layer, 1], layout[layer, 2], layout[layer, 3]
+        W = theta[w0:w0 + fan_in * fan_out].reshape((fan_in, fan_out))
+        gW = grad[w0:w0 + fan_in * fan_out].reshape((fan_in, fan_out))
+        gb = grad[b0:b0 + fan_out]
+        _weight_gradient(acts[layer], d_cur, gW, gb, B, fan_in, fan_out, wt)
+        if layer > 0:
+            WT = _transpose(W, fan_in, fan_out, wt)
+            _input_gradient(d_cur, WT, acts[layer], d_prev, B, fan_in, fan_out, zeros)
+            d_cur, d_prev = d_prev, d_cur
+    # Adam (line 13), then theta_minus <- beta theta + (1 - beta) theta_minus (line 14, Eq. 13)
+    lr, beta1, beta2, eps, beta = hp[3], hp[4], hp[5], hp[6], hp[7]
+    one_b1, one_b2, one_beta = hp[8], hp[9], hp[10]
+    step[0] += 1.0
+    small[0] = 1.0 - hp64[0] ** step[0]        # the bias corrections in float64, then rounded
+    c1 = small[0]
+    small[0] = 1.0 - hp64[1] ** step[0]
+    c2 = small[0]
+    for p in range(grad.shape[0]):
+        g = grad[p]
+        mp = adam_m[p] * beta1 + one_b1 * g
+        vp = adam_v[p] * beta2 + one_b2 * g * g
+        adam_m[p] = mp
+        adam_v[p] = vp
+        theta[p] -= lr * ((mp / c1) / (math.sqrt(vp / c2) + eps))
+        target[p] = beta * theta[p] + one_beta * target[p]
+    return loss / B
+
+
+@njit(cache=True)
+def update_work(layout, batch, dtype_probe):
+    """Scratch arrays of :func:`learner_update` for minibatches of ``batch`` rows, in the dtype of
+    ``dtype_probe`` (an array of the network's dtype)."""
+    L = layout.shape[0]
+    width = layout[0, 2]
+    for layer in range(L):
+        width = max(width, layout[layer, 3])
+    P = layout[L - 1, 1] + layout[L - 1, 3]
+    dt = dtype_probe.dtype
+    acts = np.zeros((L + 1, batch, width), dt)
+    acts_next = np.zeros((L + 1, batch, width), dt)
+    d_a = np.zeros((batch, width), dt)
+    d_b = np.zeros((batch, width), dt)
+    grad = np.zeros(P, dt)
+    wt = np.zeros(width * width, dt)
+    small = np.zeros(1 + 4 * 8 + 64, dt)
+    zeros = np.zeros(width, dt)
+    return acts, acts_next, d_a, d_b, grad, wt, small, zeros
+
+
+@njit(cache=True, parallel=True)
+def updates(theta, target, adam_m, adam_v, steps, layout, m, S, U, R, S_next, terminal, hp, hp64, clip_on):
+    """:func:`learner_update` for E learners on their minibatches (E, B, ·); returns the losses (E,)."""
+    E, B = S.shape[0], S.shape[1]
+    losses = np.empty(E)
+    for i in prange(E):
+        work = update_work(layout, B, theta[i])
+        losses[i] = learner_update(theta[i], target[i], adam_m[i], adam_v[i], steps[i:i + 1], layout, m, S[i], U[i],
+                                   R[i], S_next[i], terminal[i], hp, hp64, clip_on, work)
+    return losses
+
+
+@njit(cache=True, parallel=True)
+def heads(theta, layout, states):
+    """The output layer (before the heads' nonlinearities) of E learners for states (E, G, n): (E, G, O)."""
+    E, G, n = states.shape
+    L = layout.shape[0]
+    O = layout[L - 1, 3]
+    out = np.empty((E, G, O), theta.dtype)
+    chunk = 64
+    for i in prange(E):
+        work = update_work(layout, chunk, theta[i])
+        acts, wt = work[0], work[5]
+        for start in range(0, G, chunk):
+            count = min(chunk, G - start)
+            for b in range(count):
+                for j in range(n):
+                    acts[0, b, j] = states[i, start + b, j]
+            result = forward(theta[i], layout, acts, count, wt)
+            for b in range(count):
+                for o in range(O):
+                    out[i, start + b, o] = result[b, o]
+    return out
+
+
+# ---------------------------------------------------------------------------------------- the loops
+@njit(cache=True, inline="always")
+def _phi(x, center, low, high, s):
+    """Eq. (5): ``s = x - center`` and whether x is in D (NaN is outside; s is zero outside)."""
+    n = x.shape[0]
+    inside = True
+    for j in range(n):
+        if not (x[j] >= low[j] and x[j] <= high[j]):
+            inside = False
+    for j in range(n):
+        s[j] = x[j] - center[j] if inside else 0.0
+    return inside
+
+
+@njit(cache=True, inline="always")
+def _reward(s, u, s_next, inside_next, M1, M2, q):
+    """Eq. (6) for one transition."""
+    if not inside_next:
+        return -q
+    n, m = s.shape[0], u.shape[0]
+    quad_s = 0.0
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += (s_next[i] - s[i]) * M1[i, j]
+        quad_s += acc * (s_next[j] - s[j])
+    quad_u = 0.0
+    for j in range(m):
+        acc = 0.0
+        for i in range(m):
+            acc += u[i] * M2[i, j]
+        quad_u += acc * u[j]
+    return -quad_s - quad_u
+
+
+@njit(cache=True, parallel=True)
+def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_on,
+               buffer, size, position, capacity, x0, delta, replay_draws,
+               kind, params, rescaled, scale, plant_center, center, low, high, M1, M2, q,
+               K, kp, I, learning_starts, batch):
+    """Lines 6–29 of Algorithm 1, one behaviour of K transitions for each of E learners, in place:
+    weights, target, Adam's moments and steps, the rings ``buffer`` (E, slots, 2n + m + 2) float32
+    with ``size`` and ``position``. ``x0`` (E, n) are the starts, ``delta`` (K, E, m) the OU paths,
+    ``replay_draws`` (E, updates, batch) uniform numbers in [0, 1) from each learner's replay stream
+    (update j's index b is ``floor(draw * size)``). Returns the final states (E, n), the summed
+    rewards and the stored transitions of the behaviour (E,), and the summed TD losses and count of
+    updates (E,)."""
+    E, n = x0.shape
+    x_final = np.empty((E, n))
+    reward_sum = np.zeros(E)
+    stored = np.zeros(E, np.int64)
+    loss_sum = np.zeros(E)
+    loss_count = np.zeros(E, np.int64)
+    L = layout.shape[0]
+    for i in prange(E):
+        th, tg, am, av = theta[i], target[i], adam_m[i], adam_v[i]
+        step = steps[i:i + 1]
+        work = update_work(layout, batch, th)
+        policy_work = update_work(layout, 1, th)
+        policy_acts, policy_wt = policy_work[0], policy_work[5]
+        Sb = np.empty((batch, n), th.dtype)
+        Ub = np.empty((batch, m), th.dtype)
+        Rb = np.empty(batch, th.dtype)
+        Sn = np.empty((batch, n), th.dtype)
+        Tb = np.empty(batch, np.bool_)
+        x, x_next, s, s_next = x0[i].copy(), np.empty(n), np.empty(n), np.empty(n)
+        u, mu = np.zeros(m), np.zeros((1, m))
+        plant_work = np.empty(n)
+        ring = buffer[i]
+        draws = replay_draws[i]
+        inside = _phi(x, center, low, high, s)
+        update = 0
+        for k in range(K):                                              # line 8
+            if k % kp == 0:                                              # line 9
+                for _ in range(I):                                       # line 10
+                    held = size[i]
+                    if held >= learning_starts:
+                        for b in range(batch):                           # line 11
+                            slot = int(draws[update, b] * held)
+                            if slot >= held:
+                                slot = held - 1
+                            row = ring[slot]
+                            for j in range(n):
+                                Sb[b, j] = row[j]
+                                Sn[b, j] = row[n + m + 1 + j]
+                            for j in range(m):
+                                Ub[b, j] = row[n + j]
+                            Rb[b] = row[n + m]
+                            Tb[b] = row[2 * n + m + 1] > 0.5
+                        loss_sum[i] += learner_update(th, tg, am, av, step, layout, m, Sb, Ub, Rb, Sn, Tb, hp,
+                                                      hp64, clip_on, work)
+                        loss_count[i] += 1
+                    update += 1
+            if inside:                                                   # line 19, u = mu(s) + delta
+                for j in range(n):
+                    policy_acts[0, 0, j] = s[j]
+                out = forward(th, layout, policy_acts, 1, policy_wt)
+                _policy_into(out, 1, m, hp[2], mu, 0)
+                for j in range(m):
+                    u[j] = mu[0, j] + delta[k, i, j]
+            else:                                                        # line 26: no input outside D
+                for j in range(m):
+                    u[j] = 0.0
+            plant_step(kind, params, rescaled, plant_center, scale, x, u, x_next, plant_work)  # lines 20–21
+            inside_next = _phi(x_next, center, low, high, s_next)         # line 22
+            if inside:
+                r = _reward(s, u, s_next, inside_next, M1, M2, q)        # line 23
+                slot = position[i]                                       # line 24
+                row = ring[slot]
+                for j in range(n):
+                    row[j] = s[j]
+                    row[n + m + 1 + j] = s_next[j]
+                for j in range(m):
+                    row[n + j] = u[j]
+                row[n + m] = r
+                row[2 * n + m + 1] = 0.0 if inside_next else 1.0
+                position[i] = (slot + 1) % capacity
+                if size[i] < capacity:
+                    size[i] += 1
+                reward_sum[i] += r
+                stored[i] += 1
+            for j in range(n):                                           # line 28
+                x[j] = x_next[j]
+                s[j] = s_next[j]
+            inside = inside_next
+        x_final[i] = x
+    return x_final, reward_sum, stored, loss_sum, loss_count
+
+
+@njit(cache=True, parallel=True)
+def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, scale, plant_center,
+                 center, low, high, M1, M2, q):
+    """The greedy closed loop of E learners, ``u = mu(phi(x))`` in D and 0 outside (Algorithm 1 line
+    26; non-finite inputs become 0), for K steps from the starts (E, B, n), with the rewards of Eq. (6)
+    over the transitions that start in D. The policy is evaluated for the states in D only, those of
+    a learner's B starts together. Returns the final states (E, B, n), the last inputs (E, B, m), the
+    last moves ``||x_K - x_{K-1}||_inf`` (E, B), the reward sums and the transition counts (E, B)."""
+    E, B, n = starts.shape
+    final_state = np.empty((E, B, n))
+    final_input = np.zeros((E, B, m))
+    last_move = np.zeros((E, B))
+    reward_sum = np.zeros((E, B))
+    transitions = np.zeros((E, B), np.int64)
+    for i in prange(E):
+        th = theta[i]
+        work = update_work(layout, B, th)
+        acts, wt = work[0], work[5]
+        x = starts[i].copy()
+        x_next = np.empty((B, n))
+        s = np.zeros((B, n))
+        s_next = np.zeros((B, n))
+        inside = np.zeros(B, np.bool_)
+        inside_next = np.zeros(B, np.bool_)
+        rows = np.empty(B, np.int64)
+        mu = np.zeros((B, m))
+        u = np.zeros((B, m))
+        plant_work = np.empty(n)
+        for b in range(B):
+            inside[b] = _phi(x[b], center, low, high, s[b])
+        for k in range(K):
+            count = 0
+            for b in range(B):
+                if inside[b]:
+                    rows[count] = b
+                    for j in range(n):
+                        acts[0, count, j] = s[b, j]
+                    count += 1
+                for j in range(m):
+                    u[b, j] = 0.0
+            if count:
+                out = forward(th, layout, acts, count, wt)
+                _policy_into(out, count, m, mu_scale, mu, 0)
+                for c in range(count):
+                    for j in range(m):
+                        value = mu[c, j]
+                        u[rows[c], j] = value if math.isfinite(value) else 0.0
+            for b in range(B):
+                plant_step(kind, params, rescaled, plant_center, scale, x[b], u[b], x_next[b], plant_work)
+                inside_next[b] = _phi(x_next[b], center, low, high, s_next[b])
+                if inside[b]:
+                    reward_sum[i, b] += _reward(s[b], u[b], s_next[b], inside_next[b], M1, M2, q)
+                    transitions[i, b] += 1
+                if k == K - 1:
+                    move = 0.0
+                    for j in range(n):
+                        move = max(move, abs(x_next[b, j] - x[b, j]))
+                    last_move[i, b] = move
+                for j in range(n):
+                    x[b, j] = x_next[b, j]
+                    s[b, j] = s_next[b, j]
+                inside[b] = inside_next[b]
+        for b in range(B):
+            for j in range(n):
+                final_state[i, b, j] = x[b, j]
+            for j in range(m):
+                final_input[i, b, j] = u[b, j]
+    return final_state, final_input, last_move, reward_sum, transitions
+
+
+def threads() -> int:
+    """The threads the kernels run on (``numba.get_num_threads``)."""
+    return numba.get_num_threads()
