@@ -52,7 +52,13 @@ def _api():
     # resolve submodules that this tree does not have).
     package = Path(chaos_naf.__file__).parent
     if (package / "paper" / "algorithm.py").is_file():
+        from chaos_naf.paper import algorithm
         from chaos_naf.paper.algorithm import LearnerStreams, Learners
+
+        # the learners of the tree's default engine (the compiled one, where the tree has it)
+        make = getattr(algorithm, "make_learners", None)
+        if make is not None:
+            Learners = make  # noqa: N806 - a factory with the class's signature
     else:  # revisions before the paper/ours/runs layout
         from chaos_naf.trainer import LearnerStreams
         from chaos_naf.trainer import _Learners as Learners
@@ -107,6 +113,8 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
             figures["protocol_workers"] = 1
         figures["protocol_s"] = time.perf_counter() - started
         figures["protocol"] = {"learners": 100, "behaviours": protocol, "K": K}
+    if (Path(chaos_naf.__file__).parent / "paper" / "kernels.py").is_file():
+        figures.update(_compiled_figures(chaos_naf, task, quick))
     if device != "cpu":
         if not torch.cuda.is_available():
             figures["device"] = f"{device}: torch sees no GPU here"
@@ -114,6 +122,93 @@ def measure(quick: bool, protocol: int, device: str) -> dict:
             for E in (100, 1000):
                 figures[f"{device}_behaviour_E{E}"] = one_behaviour(config.replace(device=device), E)
     return figures
+
+
+def _flops_per_row(widths) -> int:
+    """Multiply-adds of one forward pass, as FLOPs (2 per multiply-add)."""
+    return 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+
+
+def _compiled_figures(chaos_naf, task, quick: bool) -> dict:
+    """The compiled engine's own figures: one update and one step of 100 learners (time, FLOPs,
+    GFLOP/s against the core's peak), and a behaviour with its evaluation for E = 1, 10, 100, 1000
+    on 1 and 2 threads (K = 2000)."""
+    import numba
+    import numpy as np
+
+    from chaos_naf.paper import kernels
+    from chaos_naf.paper.algorithm import LearnerStreams, make_learners
+
+    figures = {}
+    config = chaos_naf.Config()
+    widths = [2, *config.hidden, 3]
+    row = _flops_per_row(widths)
+    batch = config.batch_size
+    update_flops = batch * 4 * row            # target forward, forward, weight and input gradients
+    learners = make_learners(config, task, [LearnerStreams(s) for s in range(100)])
+    rng = np.random.default_rng(0)
+    E, n, m = 100, 2, 1
+    S = rng.normal(size=(E, batch, n)).astype(np.float32)
+    U = rng.normal(size=(E, batch, m)).astype(np.float32)
+    R = -rng.random((E, batch)).astype(np.float32)
+    T = rng.random((E, batch)) < 0.2
+    args = (learners.theta, learners.target, learners.adam_m, learners.adam_v, learners.steps, learners.layout, m,
+            S, U, R, S, T, learners.hp, learners.hp64, False)
+    for threads in (1, 2):
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        kernels.updates(*args)
+        best = float("inf")
+        for _ in range(5):
+            started = time.perf_counter()
+            for _ in range(20):
+                kernels.updates(*args)
+            best = min(best, (time.perf_counter() - started) / 20)
+        figures[f"update_E100_threads{threads}_ms"] = best * 1e3
+    figures["update_flops_E100"] = 100 * update_flops
+    # a step of 100 learners inside D: the policy (one state each), the plant, phi, the reward, the buffer
+    steps = 2000 if quick else 10800
+    step_config = config.replace(steps_per_behaviour=steps, learning_starts=10 ** 9, start_burn_in=0,
+                                 init_low=tuple(np.asarray(task.region.center) - 0.01),
+                                 init_high=tuple(np.asarray(task.region.center) + 0.01))
+    for threads in (1, 2):
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        stepping = make_learners(step_config, task, [LearnerStreams(s) for s in range(100)])
+        stepping.behaviour()
+        started = time.perf_counter()
+        _, stored, _ = stepping.behaviour()
+        figures[f"step_E100_threads{threads}_us"] = (time.perf_counter() - started) / steps * 1e6
+        figures[f"step_E100_inside_share"] = float(stored.sum() / (100 * steps))
+    figures["step_flops_E100"] = 100 * row
+    scaling = config.replace(steps_per_behaviour=2000)
+    for threads in (1, 2):
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        for E in (1, 10, 100, 1000):
+            scaled = make_learners(scaling, task, [LearnerStreams(s) for s in range(E)])
+            started = time.perf_counter()
+            scaled.behaviour()
+            scaled.greedy_metrics(scaling.eval_starts, [s.eval for s in scaled.streams])
+            figures[f"scaling_E{E}_threads{threads}_s"] = time.perf_counter() - started
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    return figures
+
+
+def _start_times(tree: Path) -> dict:
+    """Seconds from a fresh process's start to the end of a short behaviour of one learner, with an
+    empty numba cache (the first run: the kernels compile) and again with the cache it filled."""
+    cache = Path(tempfile.mkdtemp(prefix="chaos_naf-numba-"))
+    script = ("import time; t = time.perf_counter(); import chaos_naf; "
+              "from chaos_naf import Config, train; "
+              "train(Config(behaviours=1, steps_per_behaviour=200, observe_initial=200, observe_steps=200, "
+              "eval_starts=1, final_eval_starts=1), [0], progress=False); print(time.perf_counter() - t)")
+    env = {**os.environ, "PYTHONPATH": str(tree), "NUMBA_CACHE_DIR": str(cache)}
+    times = {}
+    for name in ("first_run_s", "cached_start_s"):
+        out = subprocess.run([sys.executable, "-c", script], cwd=tempfile.gettempdir(), env=env,
+                             capture_output=True, text=True)
+        if out.returncode:
+            raise SystemExit(f"bench.py: the start of {tree} failed:\n{out.stderr[-3000:]}")
+        times[name] = float(out.stdout.strip().splitlines()[-1])
+    return times
 
 
 # ------------------------------------------------------------------------------------ reporting
@@ -155,6 +250,26 @@ def _rows(figures: dict) -> list[tuple[str, float, str]]:
         p = figures["protocol"]
         rows.append((f"protocol {p['learners']} x {p['behaviours']} (K = {p['K']}), "
                      f"{figures['protocol_workers']} process(es)", figures["protocol_s"], "s"))
+    if "update_E100_threads1_ms" in figures:
+        peak = 100.0    # GFLOP/s of one core of the machine the figures were taken on (float32, AVX2 + FMA)
+        for threads in (1, 2):
+            ms = figures[f"update_E100_threads{threads}_ms"]
+            rows.append((f"compiled: update of 100 learners, {threads} thread(s) "
+                         f"({figures['update_flops_E100'] / 1e6:.0f} MFLOP, "
+                         f"{figures['update_flops_E100'] / ms / 1e6:.0f} GFLOP/s of {peak * threads:.0f})", ms, "ms"))
+        for threads in (1, 2):
+            us = figures[f"step_E100_threads{threads}_us"]
+            rows.append((f"compiled: step of 100 learners in D, {threads} thread(s) "
+                         f"({figures['step_flops_E100'] / 1e3:.0f} kFLOP of policy, "
+                         f"{figures['step_flops_E100'] / us / 1e3:.1f} GFLOP/s)", us, "us"))
+        for threads in (1, 2):
+            for E in (1, 10, 100, 1000):
+                rows.append((f"compiled: behaviour + evaluation, K = 2000, E = {E}, {threads} thread(s)",
+                             figures[f"scaling_E{E}_threads{threads}_s"], "s"))
+    for key in ("first_run_s", "cached_start_s"):
+        if key in figures:
+            rows.append(("start to a first behaviour, " + ("empty numba cache (compiling)" if key == "first_run_s"
+                                                            else "cached kernels"), figures[key], "s"))
     for key, value in figures.items():
         if key.endswith(("_behaviour_E100", "_behaviour_E1000")):
             rows.append((f"{key}: training + evaluation", value["training_s"] + value["evaluation_s"], "s"))
@@ -205,10 +320,12 @@ def main(argv=None) -> int:
         for r in range(args.repeat):
             for name, tree in trees.items():
                 rounds[name].append(_run_in(tree, args, args.protocol if r == 0 else 0))
+        starts = {name: _start_times(tree) for name, tree in trees.items()
+                  if not args.quick and (tree / "chaos_naf" / "paper" / "kernels.py").is_file()}
     finally:
         if worktree is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
-    sides = {name: _best(figures) for name, figures in rounds.items()}
+    sides = {name: {**_best(figures), **starts.get(name, {})} for name, figures in rounds.items()}
     names = list(sides)
     table = {name: _rows(figures) for name, figures in sides.items()}
     print(f"{'figure':62s}" + "".join(f"{name:>14s}" for name in names) + ("   ratio" if len(names) == 2 else ""))

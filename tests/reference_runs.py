@@ -1,9 +1,16 @@
-"""Small training runs whose every output is recorded at revision fa2c3fb (``tests/data``).
+"""Small training runs whose every output is recorded (``tests/data``), on each engine.
 
 ``tests/test_reference_runs.py`` trains them again with today's code and compares bitwise: the
 map is chaotic, so any change of rounding anywhere in a training run (the closed loop, the
-network, the buffer, the bias removal) changes every number. A change that is meant to alter
-results records new references with ``python tests/reference_runs.py`` and says so.
+network, the buffer, the bias removal) changes every number.
+
+* on the reference engine (torch, ``engine="reference"``) the runs are those recorded at revision
+  fa2c3fb (``reference_fa2c3fb*.npz``): its arithmetic has not changed since;
+* on the compiled engine (the default) they are those of ``COMPILED_FILE``, recorded with the
+  engine (the Rössler return map has no compiled form and trains on the reference engine there too).
+
+A change that is meant to alter the compiled engine's results records new references with
+``python tests/reference_runs.py`` (the compiled engine only) and says so.
 
 Only the package's top-level names are used, so the runs mean the same thing across layouts.
 """
@@ -15,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 REFERENCE_FILE = Path(__file__).parent / "data" / "reference_fa2c3fb.npz"
+#: The compiled engine's runs, recorded on an AMD EPYC (Zen 3, AVX2 + FMA, no AVX-512).
+COMPILED_FILE = Path(__file__).parent / "data" / "reference_compiled_amd_avx2.npz"
 
 #: Short runs on every kind of system, both methods; restarts and retraining both occur.
 SMALL = dict(behaviours=3, steps_per_behaviour=600, update_interval=20, observe_initial=2000,
@@ -51,10 +60,11 @@ def cases():
     }
 
 
-def run_case(config, seeds, system) -> dict:
-    """Every array a TrainingResult holds, flattened to name → array."""
+def run_case(config, seeds, system, engine: str = "compiled") -> dict:
+    """Every array a TrainingResult of ``engine`` holds, flattened to name → array."""
     from chaos_naf import make_task, train
 
+    config = config.replace(engine=engine)
     task = make_task(config, system=system) if system is not None else None
     result = train(config, seeds, task=task, progress=False)
     arrays = {f"history/{k}": np.asarray(v) for k, v in result.history.items()}
@@ -70,10 +80,11 @@ def run_case(config, seeds, system) -> dict:
     return arrays
 
 
-def record(path: Path = REFERENCE_FILE) -> None:
+def record(path: Path = COMPILED_FILE) -> None:
+    """Record the compiled engine's runs of every case into ``path``."""
     arrays = {}
     for name, (config, seeds, system) in cases().items():
-        for key, value in run_case(config, seeds, system).items():
+        for key, value in run_case(config, seeds, system, "compiled").items():
             arrays[f"{name}:{key}"] = value
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)

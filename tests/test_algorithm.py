@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from chaos_naf import Config
+from chaos_naf.paper.compiled import CompiledLearners
 from chaos_naf.paper.algorithm import (HISTORY_KEYS, BatchedAdam, BehaviourEnd, LearnerStreams, Learners,
                                        TrainingResult, greedy_metrics, td_targets, torch_threads_for, train,
                                        value_extremes)
@@ -297,8 +298,10 @@ def test_short_training_beats_untrained_controller(paper_task):
     ~0 captures and a mean reward of about -6 per transition in D; after 8 behaviours 2-6 of 6
     learners hold x_K in D from most starts with a reward of about -0.05, and the mean learning curve
     rises by 3-5. On an AMD EPYC with AVX2 (2026-12-17), whose rounding makes other runs of the
-    chaotic map, 2 of the 6 learned and the mean curve rose by 0.9: what is checked is what holds for
-    the learners that learn, at least 2 of 6.
+    chaotic map, 2 of the 6 learned and the mean curve rose by 0.9. On the compiled engine (this
+    machine, AVX2), 5 of 6 learned, one of them within the first behaviour (its curve -0.22 there,
+    -0.019 at the end), and the mean curve rose by 1.7: what is checked is what holds for the
+    learners that learn, at least 2 of 6, and for the mean curve.
     """
     config = Config(behaviours=8, eval_starts=2, final_eval_starts=8)
     seeds = list(range(6))
@@ -311,7 +314,8 @@ def test_short_training_beats_untrained_controller(paper_task):
     curve = result.history["learning_curve"]
     good = (result.final["capture_fraction"] >= 0.75) & (result.final["mean_reward"] > -0.5)
     assert good.sum() >= 2, result.final
-    assert np.all(curve[-1][good] > curve[0][good] + 1.0), curve
+    assert np.all(curve[-1][good] > curve[0][good]), curve
+    assert curve[-1].mean() > curve[0].mean() + 1.0, curve
     assert np.all(result.final["mean_reward"][good] > baseline["mean_reward"].mean() + 1.0)
     # a learner that captures stays in D during its exploring behaviours: many more stored transitions
     transitions = result.history["training_transitions"]
@@ -372,7 +376,7 @@ def test_hooks_see_the_end_of_every_behaviour_and_change_nothing(tiny_config, ti
     seen = []
 
     def hook(end: BehaviourEnd):
-        assert isinstance(end.learners, Learners) and end.learners.seeds == [0, 1]
+        assert isinstance(end.learners, (Learners, CompiledLearners)) and end.learners.seeds == [0, 1]
         filled = np.isfinite(end.history["training_transitions"]).all(axis=1)
         seen.append((end.index, {k: v.copy() for k, v in end.metrics.items()}, filled.copy()))
 

@@ -9,6 +9,7 @@ import torch
 
 from chaos_naf import Config, train
 from chaos_naf.paper.algorithm import BehaviourHook, Learners
+from chaos_naf.paper.compiled import CompiledLearners
 from chaos_naf.paper.systems import GumowskiMira
 from chaos_naf.paper.task import make_task
 from chaos_naf.runs.parallel import EvaluationProcess, train_in_parallel
@@ -105,6 +106,7 @@ def test_an_error_in_the_evaluation_process_is_raised_in_training(tiny_config, t
         raise FloatingPointError("the closed loop produced a non-finite state")
 
     monkeypatch.setattr(Learners, "greedy_metrics", diverges)      # the forked child inherits it
+    monkeypatch.setattr(CompiledLearners, "greedy_metrics", diverges)
     with pytest.raises(FloatingPointError, match="non-finite"):
         train(tiny_config, [0, 1], task=tiny_task, progress=False, evaluations=EvaluationProcess)
 

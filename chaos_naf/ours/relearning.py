@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..paper.algorithm import Learners, LearnerStreams, TrainingResult, torch_threads_for
+from ..paper.algorithm import LearnerStreams, TrainingResult, make_learners, torch_threads_for
 from ..paper.controller import Controller
 from ..paper.network import NAFEnsemble
 from ..paper.region import BoxRegion
@@ -118,7 +118,7 @@ def relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, b
 
 def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
     """The stages of ``plan`` as flat arrays (name → array), the form :func:`stages_from_arrays` reads:
-    the learners of one run of Algorithm 1 (:class:`~chaos_naf.paper.algorithm.Learners`,
+    the learners of one run of Algorithm 1 (:func:`~chaos_naf.paper.algorithm.make_learners`,
     warm-started from the trained weights) after 0, 1, ..., ``plan.behaviours`` behaviours, each
     passed through :func:`_finished_stage`."""
     config, seeds, initial = plan.config, plan.seeds, plan.initial
@@ -128,7 +128,7 @@ def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
         started = time.perf_counter()
         _store(arrays, 0, _finished_stage(config, seeds, task, initial, progress, checked=False),
                time.perf_counter() - started, task.region)
-        learners = Learners(config, task, [LearnerStreams(seed) for seed in seeds])
+        learners = make_learners(config, task, [LearnerStreams(seed) for seed in seeds])
         learners.warm_start(initial)
         for m in tqdm(range(1, plan.behaviours + 1), desc=f"re-learning {len(seeds)} learner(s)",
                       disable=not progress):

@@ -192,6 +192,11 @@ class Learners:
         self.optimiser.reset(rows)
         self.buffers.clear(rows)
 
+    def load_weights(self, params: Sequence[torch.Tensor]) -> None:
+        """Replace the weights (not the target weights) by ``params``, in the order and shapes of
+        :attr:`NAFEnsemble.params` (a copy of the weights another process trained, to evaluate)."""
+        self.network.load_learner_params(params)
+
     def warm_start(self, params: Sequence[torch.Tensor]) -> None:
         """Start every learner from trained weights (learning that continues on a changed plant):
         tensors in the order and shapes of :attr:`NAFEnsemble.params`, learner i in row i, copied

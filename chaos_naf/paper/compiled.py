@@ -166,10 +166,8 @@ class CompiledLearners:
     def restart(self, rows: np.ndarray, seeds: Sequence[int]) -> None:
         """Replace learners ``rows`` by new learners of ``seeds`` (fresh streams, weights, target,
         optimiser state and an empty buffer), as :meth:`Learners.restart` does."""
-        from .algorithm import LearnerStreams
-
         rows = [int(r) for r in rows]
-        streams = [LearnerStreams(seed) for seed in seeds]
+        streams = [type(self.streams[row])(seed) for row, seed in zip(rows, seeds)]     # LearnerStreams
         for row, stream in zip(rows, streams):
             self.streams[row] = stream
             self.seeds[row] = stream.seed
@@ -182,16 +180,24 @@ class CompiledLearners:
         self.size[rows] = 0
         self.position[rows] = 0
 
+    def load_weights(self, params: Sequence) -> None:
+        """Replace the weights (not the target weights) by ``params``: tensors or arrays in the
+        order and shapes of :attr:`NAFEnsemble.params`, as :meth:`NAFEnsemble.load_learner_params`
+        checks them."""
+        E = len(self.streams)
+        arrays = [np.asarray(p.detach().cpu().numpy() if isinstance(p, _tensor_type()) else p) for p in params]
+        expected = self.params()
+        if len(arrays) != len(expected):
+            raise ValueError(f"expected {len(expected)} weight tensors, got {len(arrays)}")
+        for array, own in zip(arrays, expected):
+            if array.shape != own.shape:
+                raise ValueError(f"weight of shape {array.shape} does not fit {own.shape}")
+        self.theta[:] = np.concatenate([a.reshape(E, -1) for a in arrays], axis=1).astype(self.dtype)
+
     def warm_start(self, params: Sequence) -> None:
         """Start every learner from trained weights (tensors or arrays in the order and shapes of
         :attr:`NAFEnsemble.params`), copied into the weights and the target weights."""
-        E = len(self.streams)
-        arrays = [np.asarray(p.detach().cpu().numpy() if hasattr(p, "detach") else p) for p in params]
-        expected = self.params()
-        if len(arrays) != len(expected) or any(a.shape != e.shape for a, e in zip(arrays, expected)):
-            raise ValueError(f"expected {len(expected)} weight tensors of shapes "
-                             f"{[e.shape for e in expected]}; got {[a.shape for a in arrays]}")
-        self.theta[:] = np.concatenate([a.reshape(E, -1) for a in arrays], axis=1).astype(self.dtype)
+        self.load_weights(params)
         self.target[:] = self.theta
 
     # -------------------------------------------------------------------------------- behaviours
@@ -286,6 +292,13 @@ class CompiledLearners:
             L[..., diagonal, diagonal] = np.exp(L[..., diagonal, diagonal])
             largest = np.linalg.eigvalsh(L @ np.swapaxes(L, -1, -2)).max(axis=(1, 2))
         return {"max_value": out[..., 0].max(axis=1), "max_P": largest}
+
+
+def _tensor_type():
+    """torch's tensor class (torch imported only when weights arrive as tensors)."""
+    import torch
+
+    return torch.Tensor
 
 
 def _plant_arguments(form: CompiledForm, state_dim: int) -> tuple:

@@ -91,8 +91,8 @@ _HASHED_MODULES = frozenset(("chaos_naf." + name[:-3].replace("/", ".")).removes
                             for name in TRAINING_SOURCES)
 
 #: What a training run runs on besides the package: numpy, scipy (region clustering, the ODE
-#: solver, the OU filter) and torch, Python and the machine's architecture.
-_LIBRARIES = library_versions(("numpy", "scipy", "torch"))
+#: solver, the OU filter), torch, numba and its LLVM (the compiled engine), Python and the machine's architecture.
+_LIBRARIES = library_versions(("numpy", "scipy", "torch", "numba", "llvmlite"))
 
 
 # ------------------------------------------------------------------------------- the description

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
+from ..paper.config import ENGINES
 from ..paper.files import dumps_json
 from .run_folder import (RunFolderError, aggregate, check_evaluation_fits, check_out_dir, load_controllers,
                          read_summary, write_run)
@@ -197,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help="bias-removal: retrainings of a learner that fails its self-check "
                                f"(default {METHOD_SETTINGS.get('bias-removal', {}).get('retrain_attempts', 0)})")
     learning.add_argument("--device", help="torch device: cpu (default) or cuda")
+    learning.add_argument("--engine", choices=ENGINES,
+                          help="what computes Algorithm 1: compiled (default; numba, every core, the maps the "
+                               "package ships on the CPU) or reference (the torch implementation it is checked "
+                               "against; other numbers, the same distribution)")
     _add_region_options(train, "--region-seed")
 
     evaluate = commands.add_parser("evaluate", help="run the controllers of a training folder greedily",
@@ -218,7 +223,7 @@ def _config_from(args, base: dict | None = None, recorded: dict | None = None, *
     fields = ("eps", "p", "region_seed", "observe_initial", "observe_steps", "region_half_width", "ou_sigma",
               "ou_theta", "steps_per_behaviour", "update_interval", "updates_per_round", "learning_rate",
               "batch_size", "gamma", "eval_starts", "final_eval_starts", "probe_steps", "retrain_attempts",
-              "device")
+              "device", "engine")
     changes = {k: v for k, v in fixed.items() if v is not None}
     method = changes.pop("method", "paper")
     for name in fields:
@@ -381,6 +386,9 @@ def _cmd_train(args) -> int:
     from ..ours.methods import train
     from .parallel import evaluations_on_cores
 
+    if not args.quiet:       # the engine's notes (compiling once; a plant on the reference engine), one line each
+        _log_to_stderr()
+
     # DIR appears only when the run is done (write_run): the progress CSV lives beside it meanwhile
     absolute = out.resolve()
     absolute.parent.mkdir(parents=True, exist_ok=True)
@@ -391,10 +399,11 @@ def _cmd_train(args) -> int:
         raise CliError(f"cannot write the progress log {str(progress_path)!r}: {error}") from None
     print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} behaviours; "
           f"progress: {os.path.relpath(progress_path)}", flush=True)
-    # torch on one CPU thread; on more than one core, the greedy evaluations beside the training (the
-    # same numbers; the progress log then follows one behaviour behind)
+    # the compiled engine on every core; the reference engine's torch on one CPU thread, with the greedy
+    # evaluations beside the training on more than one core (the same numbers; the progress log then
+    # follows one behaviour behind)
     result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log],
-                   evaluations=evaluations_on_cores())
+                   evaluations=evaluations_on_cores(config, task.system))
     summary = write_run(result, out, overwrite=args.overwrite)
     try:
         os.replace(progress_path, absolute / "progress.csv")
@@ -582,6 +591,19 @@ def _checked_seeds(seeds) -> list[int]:
         return check_seeds(seeds)
     except ValueError as error:
         raise CliError(f"invalid seeds: {error}") from None
+
+
+def _log_to_stderr() -> None:
+    """The package's notes (the ``chaos_naf`` logger, INFO and up) as ``chaos-naf: ...`` lines on stderr."""
+    import logging
+
+    logger = logging.getLogger("chaos_naf")
+    if not any(getattr(h, "chaos_naf_cli", False) for h in logger.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+        handler.chaos_naf_cli = True
+        logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
 
 
 def _one_line(message) -> str:

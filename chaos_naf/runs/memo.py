@@ -47,7 +47,7 @@ METHOD_SOURCES = wing_sources()
 _METHOD_DIGEST = source_digest(METHOD_SOURCES)
 
 _VERSIONS = {"chaos_naf": __version__,
-             **library_versions(("numpy", "scipy", "torch", "gymnasium", "stable-baselines3"))}
+             **library_versions(("numpy", "scipy", "torch", "numba", "llvmlite", "gymnasium", "stable-baselines3"))}
 
 
 def array_digest(arrays) -> str:

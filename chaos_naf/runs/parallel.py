@@ -30,6 +30,7 @@ import torch
 from ..ours.methods import METHODS, Config, train
 from ..paper.algorithm import (Evaluations, Learners, TrainingResult, greedy_metrics, torch_threads_for,
                                value_extremes)
+from ..paper.compiled import kernel_threads, resolve_engine
 from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays, split_arrays
@@ -45,10 +46,12 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def evaluations_on_cores():
-    """How a training in this process best computes its greedy evaluations: :class:`EvaluationProcess`
-    where this process may use more than one core, else None (in this process, as it trains)."""
-    return EvaluationProcess if default_workers() > 1 else None
+def evaluations_on_cores(config: Config, system):
+    """How a training of ``config`` on ``system`` in this process best computes its greedy
+    evaluations: on the reference engine, :class:`EvaluationProcess` where this process may use more
+    than one core; else None (in this process: the compiled engine's kernels use every core)."""
+    engine, _ = resolve_engine(config, system)
+    return EvaluationProcess if engine == "reference" and default_workers() > 1 else None
 
 
 class EvaluationProcess(Evaluations):
@@ -153,7 +156,7 @@ def _serve(learners: Learners, connection) -> None:
             return
         for row, stream in restarted.items():
             learners.streams[row] = stream
-        learners.network.load_learner_params([torch.from_numpy(w) for w in weights])
+        learners.load_weights([torch.from_numpy(w) for w in weights])
         try:
             if kind == "final":      # index: the learners from which on the child evaluates
                 connection.send(("streams", index, {row: learners.streams[row].eval for row in range(index)}))
@@ -180,25 +183,30 @@ def _final_of_rows(learners: Learners, rows) -> dict:
 
 def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | None = None, task: Task | None = None,
                       progress: bool = False) -> TrainingResult:
-    """:func:`chaos_naf.train` on ``workers`` processes (default: the cores available; 1 runs in this
-    process): the method's training (``Method.stage``) in ``workers // 2`` chunks of learners, each
-    beside the process that computes its greedy evaluations (:class:`EvaluationProcess`); then the
-    method's work on the trained learners (``Method.finish``: the bias removal's probes, self-check
-    and retraining) in ``workers`` chunks. A plant whose rows are not independent
-    (``ControlledMap.rows_independent``) is never split into chunks. Bitwise the result of one
-    process; ``wall_time_s`` is the wall time of the whole run. With ``progress``, the first chunk
-    shows its bar."""
+    """:func:`chaos_naf.train` on ``workers`` cores (default: the cores available; 1 runs in this
+    process on one core), then the method's work on the trained learners (``Method.finish``: the
+    bias removal's probes, self-check and retraining) in ``workers`` chunks of learners, one process
+    each. The method's training (``Method.stage``) runs on the compiled engine in this process, its
+    kernels on ``workers`` threads; on the reference engine in ``workers // 2`` chunks of learners,
+    each beside the process that computes its greedy evaluations (:class:`EvaluationProcess`). A
+    plant whose rows are not independent (``ControlledMap.rows_independent``) is never split into
+    chunks. Bitwise the result of one process on one core; ``wall_time_s`` is the wall time of the
+    whole run. With ``progress``, the first chunk shows its bar."""
     seeds = check_seeds(seeds)
     workers = default_workers() if workers is None else check_integer("workers", workers, 1)
-    if workers <= 1:
-        return train(config, seeds, task=task, progress=progress)
     started = time.perf_counter()
     task = task if task is not None else make_task(config)          # the region once, for every chunk
     method = METHODS[config.method]
+    compiled = resolve_engine(config, task.system)[0] == "compiled"
+    if workers <= 1:
+        with kernel_threads(1):
+            return train(config, seeds, task=task, progress=progress)
     split = task.system.rows_independent    # else its learners step together: not split
-    chunks = max(1, min(workers // 2, len(seeds))) if split else 1
-    with torch_threads_for(config):
-        if chunks == 1:
+    chunks = max(1, min(workers // 2, len(seeds))) if split and not compiled else 1
+    with torch_threads_for(config), kernel_threads(workers):
+        if compiled:
+            result = method.stage(config, seeds, task=task, progress=progress)
+        elif chunks == 1:
             result = method.stage(config, seeds, task=task, progress=progress, evaluations=EvaluationProcess)
         else:
             parts = [list(map(int, part)) for part in np.array_split(np.array(seeds), chunks)]
@@ -235,5 +243,6 @@ def _train_chunk(config: Config, seeds: list, task: Task, progress: bool) -> dic
 def _finish_chunk(config: Config, arrays: dict, task: Task, progress: bool) -> dict:
     torch.set_num_threads(1)
     result = result_from_arrays(arrays, config, task)
-    METHODS[config.method].finish(result, progress)
+    with kernel_threads(1):          # each chunk has a core of its own
+        METHODS[config.method].finish(result, progress)
     return result_to_arrays(result)
