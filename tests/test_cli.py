@@ -184,6 +184,25 @@ def test_bias_removal_method_implies_its_settings(tmp_path):
     assert row["attempts"] in (1, 2)
 
 
+def test_the_engine_is_a_flag_recorded_in_the_summary(run_dir, tmp_path, capsys):
+    assert _strict_json((run_dir / "summary.json").read_text())["config"]["engine"] == "compiled"
+    out = tmp_path / "reference"
+    assert cli.main(["train", *TINY_TRAIN, "--engine", "reference", "--out", str(out)]) == 0
+    assert _strict_json((out / "summary.json").read_text())["config"]["engine"] == "reference"
+    capsys.readouterr()
+    assert cli.main(["train", *TINY_TRAIN, "--engine", "fast", "--out", str(tmp_path / "x")]) == 2
+    assert "--engine" in _error_line(capsys) and not (tmp_path / "x").exists()
+
+
+def test_a_plant_without_a_compiled_form_says_so_in_one_line(tmp_path, capsys):
+    out = tmp_path / "rossler"
+    argv = ["train", "--system", "rossler", "-E", "1", "-M", "1", "--steps-per-behaviour", "20", "--eval-starts", "1",
+            "--final-eval-starts", "1", "--observe-initial", "60", "--observe-steps", "30", "--out", str(out)]
+    assert cli.main(argv) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "reference engine" in line]
+    assert len(notes) == 1 and notes[0].startswith("chaos-naf: ") and "no compiled form" in notes[0]
+
+
 # ---------------------------------------------------------------------------------------- evaluate
 def test_evaluate_json(run_dir, capsys):
     assert cli.main(["evaluate", str(run_dir), "--starts", "3", "--steps", "200", "--json"]) == 0

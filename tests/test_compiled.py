@@ -116,6 +116,22 @@ def test_the_greedy_closed_loop_is_the_reference_ones_to_float32_rounding(tiny_t
     assert set(ours) == set(closed_loop_metrics(theirs, tiny_task.region, tiny_task.system.true_fixed_points(), 3))
 
 
+def test_a_closed_loop_of_the_results_policy_repeats_the_engines_evaluation_bitwise(tiny_task):
+    """The result's network acts as the engine evaluated: the final evaluation's loop from the
+    reference start is repeated bit for bit by closed_loop(GreedyPolicy(result.network.act))."""
+    config = Config(**{**TINY, "behaviours": 3})
+    result = train(config, [0, 1, 2], task=tiny_task, progress=False)
+    start = np.tile(tiny_task.system.reference_start, (3, 1))
+    policy = GreedyPolicy(result.network.act, tiny_task.region, 3, 1)
+    loop = closed_loop(tiny_task.system, policy, start, config.steps_per_behaviour)
+    np.testing.assert_array_equal(loop.final_state, result.final["paper_start_final_state"])
+    np.testing.assert_array_equal(loop.final_input, result.final["paper_start_final_input"])
+    # one learner's inputs do not depend on the learners or states evaluated with it
+    s = np.random.default_rng(0).uniform(-1, 1, (3, 7, 2))
+    together = result.network.act(s)
+    np.testing.assert_array_equal(result.network.act(s[1:2, 2:5], learners=np.array([1])), together[1:2, 2:5])
+
+
 def test_value_extremes_are_the_reference_ones(tiny_task):
     from chaos_naf.paper.algorithm import value_extremes
 

@@ -26,8 +26,8 @@ import torch
 from tqdm import tqdm
 
 from ..paper.algorithm import LearnerStreams, TrainingResult, make_learners, torch_threads_for
+from ..paper.compiled import ensemble_for
 from ..paper.controller import Controller
-from ..paper.network import NAFEnsemble
 from ..paper.region import BoxRegion
 from ..paper.systems import GumowskiMira
 from ..paper.task import make_task
@@ -144,8 +144,7 @@ def _finished_stage(config, seeds, task, params, progress, checked: bool) -> Tra
     bias-removal the probe and the bias removal re-run on the new plant (:func:`find_bias`, no
     re-evaluation), and where ``checked`` its self-check (what a run of the method with neither
     restarts nor retraining ends with; stage 0, no training, is not checked)."""
-    network = NAFEnsemble.from_params(params, task.system.state_dim, task.system.input_dim, config.hidden,
-                                      config.mu_scale, config.device)
+    network = ensemble_for(config, task.system, params, config.device)
     kind = BiasRemovalResult if config.method == "bias-removal" else TrainingResult
     stage = kind(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
     if config.method == "bias-removal":

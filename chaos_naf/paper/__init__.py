@@ -11,7 +11,9 @@ module                 paper
 ``buffer``             Algorithm 1 lines 1, 11, 26: replay buffers
 ``noise``              Eq. 14: Ornstein–Uhlenbeck exploration
 ``config``             Sec. IV's table and the choices the paper leaves open
-``algorithm``          Algorithm 1 for E learners in lock-step (Eq. 11–14)
+``algorithm``          Algorithm 1 for E learners (Eq. 11–14): ``train``, the torch reference engine
+``kernels``            Algorithm 1 compiled (numba): the network, its gradient, Adam, a behaviour, the greedy loop
+``compiled``           the compiled engine's learners, and which engine a training runs on
 ``evaluation``         the greedy closed loop (Fig. 2, 7) and its metrics: the one engine
 ``controller``         a trained greedy policy as a file (Fig. 8)
 ``env``                the task as a gymnasium environment

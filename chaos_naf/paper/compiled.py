@@ -30,7 +30,8 @@ from .noise import ou_paths
 from .systems import CompiledForm, ControlledMap
 from .task import Task
 
-__all__ = ["CompiledLearners", "resolve_engine", "kernel_threads", "param_layout", "LOGGER"]
+__all__ = ["CompiledLearners", "CompiledEnsemble", "ensemble_for", "resolve_engine", "kernel_threads", "param_layout",
+           "LOGGER"]
 
 LOGGER = logging.getLogger("chaos_naf")
 
@@ -156,12 +157,12 @@ class CompiledLearners:
         return out
 
     @property
-    def network(self) -> NAFEnsemble:
-        """The learners' networks as a :class:`NAFEnsemble` (a copy of the weights as they are now)."""
+    def network(self) -> "CompiledEnsemble":
+        """The learners' networks as a :class:`CompiledEnsemble` (a copy of the weights as they are now)."""
         import torch
 
-        return NAFEnsemble.from_params([torch.from_numpy(p) for p in self.params()], self.state_dim,
-                                       self.input_dim, self.config.hidden, self.config.mu_scale, "cpu")
+        return CompiledEnsemble.from_params([torch.from_numpy(p) for p in self.params()], self.state_dim,
+                                            self.input_dim, self.config.hidden, self.config.mu_scale, "cpu")
 
     def restart(self, rows: np.ndarray, seeds: Sequence[int]) -> None:
         """Replace learners ``rows`` by new learners of ``seeds`` (fresh streams, weights, target,
@@ -292,6 +293,47 @@ class CompiledLearners:
             L[..., diagonal, diagonal] = np.exp(L[..., diagonal, diagonal])
             largest = np.linalg.eigvalsh(L @ np.swapaxes(L, -1, -2)).max(axis=(1, 2))
         return {"max_value": out[..., 0].max(axis=1), "max_P": largest}
+
+
+class CompiledEnsemble(NAFEnsemble):
+    """The networks of learners trained by the compiled engine: a :class:`NAFEnsemble` whose
+    float32 greedy policy (:meth:`act`) computes as the engine's kernels do (the same products,
+    the same float32 tanh), so that a closed loop of ``GreedyPolicy(network.act, ...)`` repeats the
+    engine's evaluation bit for bit. float64 and everything else are :class:`NAFEnsemble`'s."""
+
+    def act(self, s, precision: str = "float32", learners=None):
+        if precision != "float32":
+            return super().act(s, precision, learners)
+        from . import kernels
+
+        s = np.asarray(s)
+        single = s.ndim == 2
+        states = np.ascontiguousarray((s[:, None, :] if single else s), dtype=np.float32)
+        theta = self._flat_float32()
+        if learners is not None:
+            theta = theta[np.asarray(learners, dtype=np.int64)]
+        widths = [self.state_dim, *self.hidden, 1 + self.input_dim + self.input_dim * (self.input_dim + 1) // 2]
+        mu = kernels.policies(theta, param_layout(widths), self.input_dim, np.float32(self.mu_scale), states)
+        return mu[:, 0] if single else mu
+
+    def _flat_float32(self) -> np.ndarray:
+        if getattr(self, "_flat", None) is None:
+            self._flat = np.ascontiguousarray(np.concatenate(
+                [p.detach().cpu().numpy().reshape(self.n_learners, -1) for p in self.params], axis=1),
+                dtype=np.float32)
+        return self._flat
+
+    def weights_changed(self) -> None:
+        super().weights_changed()
+        self._flat = None
+
+
+def ensemble_for(config: AlgorithmConfig, system: ControlledMap, params, device="cpu") -> NAFEnsemble:
+    """The networks ``params`` (in the order and shapes of :attr:`NAFEnsemble.params`) as the
+    engine a training of ``config`` on ``system`` runs on has them: a :class:`CompiledEnsemble` on
+    the compiled engine, a :class:`NAFEnsemble` on the reference one."""
+    cls = CompiledEnsemble if resolve_engine(config, system)[0] == "compiled" else NAFEnsemble
+    return cls.from_params(params, system.state_dim, system.input_dim, config.hidden, config.mu_scale, device)
 
 
 def _tensor_type():

@@ -50,47 +50,47 @@ def _gm_f1(x, eta, c):
     return eta * x + c - c / (1.0 + x * x)
 
 
-@njit(cache=True)
-def _plant_raw(kind, params, x, u, out):
+@njit(cache=True, inline="always")
+def _plant_raw(kind, params, x0, x1, u0, Y, row):
+    """The map at the state (x0, x1) (x1 unused for one dimension) and input u0, into ``Y[row]``."""
     if kind == GUMOWSKI_MIRA:
         b, eta, g = params[0], params[1], params[2]
         c = 2.0 * (1.0 - eta)
-        xk, yk = x[0], x[1]
-        x_next = yk * (1.0 + b - 0.05 * b * yk * yk) + _gm_f1(xk, eta, c) + g * u[0]
-        out[0] = x_next
-        out[1] = _gm_f1(x_next, eta, c) - xk
+        x_next = x1 * (1.0 + b - 0.05 * b * x1 * x1) + _gm_f1(x0, eta, c) + g * u0
+        Y[row, 0] = x_next
+        Y[row, 1] = _gm_f1(x_next, eta, c) - x0
     elif kind == HENON:
         a, b, g = params[0], params[1], params[2]
-        xk, yk = x[0], x[1]
-        out[0] = 1.0 - a * xk * xk + yk + g * u[0]
-        out[1] = b * xk
+        Y[row, 0] = 1.0 - a * x0 * x0 + x1 + g * u0
+        Y[row, 1] = b * x0
     else:  # LOGISTIC
         r, g = params[0], params[1]
-        out[0] = r * x[0] * (1.0 - x[0]) + g * u[0]
+        Y[row, 0] = r * x0 * (1.0 - x0) + g * u0
 
 
-@njit(cache=True)
-def plant_step(kind, params, rescaled, center, scale, x, u, out, work):
-    """``out = F(x, u)`` for one state; with ``rescaled``, in units ``z = (x - center) / scale``."""
-    if not rescaled:
-        _plant_raw(kind, params, x, u, out)
-        return
-    n = x.shape[0]
-    for i in range(n):
-        work[i] = center[i] + scale * x[i]
-    _plant_raw(kind, params, work, u, out)
-    for i in range(n):
-        out[i] = (out[i] - center[i]) / scale
+@njit(cache=True, inline="always")
+def plant_step(kind, params, rescaled, center, scale, X, U, Y, row):
+    """``Y[row] = F(X[row], U[row])`` (the maps the kernels know have one input and at most two
+    states); with ``rescaled``, in units ``z = (x - center) / scale``."""
+    n = X.shape[1]
+    x0 = X[row, 0]
+    x1 = X[row, 1] if n > 1 else 0.0
+    if rescaled:
+        x0 = center[0] + scale * x0
+        if n > 1:
+            x1 = center[1] + scale * x1
+    _plant_raw(kind, params, x0, x1, U[row, 0], Y, row)
+    if rescaled:
+        for i in range(n):
+            Y[row, i] = (Y[row, i] - center[i]) / scale
 
 
 @njit(cache=True, parallel=True)
 def plant_steps(kind, params, rescaled, center, scale, x, u):
     """The plant for N states at once (the test against the numpy maps)."""
-    N, n = x.shape
     out = np.empty_like(x)
-    for i in prange(N):
-        work = np.empty(n)
-        plant_step(kind, params, rescaled, center, scale, x[i], u[i], out[i], work)
+    for i in prange(x.shape[0]):
+        plant_step(kind, params, rescaled, center, scale, x, u, out, i)
     return out
 
 
@@ -108,42 +108,41 @@ def _relu(value, relu):
 
 @njit(cache=True, inline="always")
 def _sum32x2(S, S2, V, offset, count, init, init2, out, out2):
-    a0, a1, a2, a3, a4, a5, a6, a7 = init[0], init[1], init[2], init[3], init[4], init[5], init[6], init[7]
-    a8, a9, a10, a11, a12, a13, a14, a15 = init[8], init[9], init[10], init[11], init[12], init[13], init[14], init[15]
-    a16, a17, a18, a19, a20, a21, a22, a23 = init[16], init[17], init[18], init[19], init[20], init[21], init[22], init[23]
-    a24, a25, a26, a27, a28, a29, a30, a31 = init[24], init[25], init[26], init[27], init[28], init[29], init[30], init[31]
-    c0, c1, c2, c3, c4, c5, c6, c7 = init2[0], init2[1], init2[2], init2[3], init2[4], init2[5], init2[6], init2[7]
-    c8, c9, c10, c11, c12, c13, c14, c15 = init2[8], init2[9], init2[10], init2[11], init2[12], init2[13], init2[14], init2[15]
-    c16, c17, c18, c19, c20, c21, c22, c23 = init2[16], init2[17], init2[18], init2[19], init2[20], init2[21], init2[22], init2[23]
-    c24, c25, c26, c27, c28, c29, c30, c31 = init2[24], init2[25], init2[26], init2[27], init2[28], init2[29], init2[30], init2[31]
+    a0, a1, a2, a3, a4, a5, a6, a7 = init[offset + 0], init[offset + 1], init[offset + 2], init[offset + 3], init[offset + 4], init[offset + 5], init[offset + 6], init[offset + 7]
+    a8, a9, a10, a11, a12, a13, a14, a15 = init[offset + 8], init[offset + 9], init[offset + 10], init[offset + 11], init[offset + 12], init[offset + 13], init[offset + 14], init[offset + 15]
+    a16, a17, a18, a19, a20, a21, a22, a23 = init[offset + 16], init[offset + 17], init[offset + 18], init[offset + 19], init[offset + 20], init[offset + 21], init[offset + 22], init[offset + 23]
+    a24, a25, a26, a27, a28, a29, a30, a31 = init[offset + 24], init[offset + 25], init[offset + 26], init[offset + 27], init[offset + 28], init[offset + 29], init[offset + 30], init[offset + 31]
+    c0, c1, c2, c3, c4, c5, c6, c7 = init2[offset + 0], init2[offset + 1], init2[offset + 2], init2[offset + 3], init2[offset + 4], init2[offset + 5], init2[offset + 6], init2[offset + 7]
+    c8, c9, c10, c11, c12, c13, c14, c15 = init2[offset + 8], init2[offset + 9], init2[offset + 10], init2[offset + 11], init2[offset + 12], init2[offset + 13], init2[offset + 14], init2[offset + 15]
+    c16, c17, c18, c19, c20, c21, c22, c23 = init2[offset + 16], init2[offset + 17], init2[offset + 18], init2[offset + 19], init2[offset + 20], init2[offset + 21], init2[offset + 22], init2[offset + 23]
+    c24, c25, c26, c27, c28, c29, c30, c31 = init2[offset + 24], init2[offset + 25], init2[offset + 26], init2[offset + 27], init2[offset + 28], init2[offset + 29], init2[offset + 30], init2[offset + 31]
     for r in range(count):
         s = S[r]
         s2 = S2[r]
-        v = V[r]
-        a0 += s * v[offset + 0]; a1 += s * v[offset + 1]; a2 += s * v[offset + 2]; a3 += s * v[offset + 3]
-        a4 += s * v[offset + 4]; a5 += s * v[offset + 5]; a6 += s * v[offset + 6]; a7 += s * v[offset + 7]
-        a8 += s * v[offset + 8]; a9 += s * v[offset + 9]; a10 += s * v[offset + 10]; a11 += s * v[offset + 11]
-        a12 += s * v[offset + 12]; a13 += s * v[offset + 13]; a14 += s * v[offset + 14]; a15 += s * v[offset + 15]
-        a16 += s * v[offset + 16]; a17 += s * v[offset + 17]; a18 += s * v[offset + 18]; a19 += s * v[offset + 19]
-        a20 += s * v[offset + 20]; a21 += s * v[offset + 21]; a22 += s * v[offset + 22]; a23 += s * v[offset + 23]
-        a24 += s * v[offset + 24]; a25 += s * v[offset + 25]; a26 += s * v[offset + 26]; a27 += s * v[offset + 27]
-        a28 += s * v[offset + 28]; a29 += s * v[offset + 29]; a30 += s * v[offset + 30]; a31 += s * v[offset + 31]
-        c0 += s2 * v[offset + 0]; c1 += s2 * v[offset + 1]; c2 += s2 * v[offset + 2]; c3 += s2 * v[offset + 3]
-        c4 += s2 * v[offset + 4]; c5 += s2 * v[offset + 5]; c6 += s2 * v[offset + 6]; c7 += s2 * v[offset + 7]
-        c8 += s2 * v[offset + 8]; c9 += s2 * v[offset + 9]; c10 += s2 * v[offset + 10]; c11 += s2 * v[offset + 11]
-        c12 += s2 * v[offset + 12]; c13 += s2 * v[offset + 13]; c14 += s2 * v[offset + 14]; c15 += s2 * v[offset + 15]
-        c16 += s2 * v[offset + 16]; c17 += s2 * v[offset + 17]; c18 += s2 * v[offset + 18]; c19 += s2 * v[offset + 19]
-        c20 += s2 * v[offset + 20]; c21 += s2 * v[offset + 21]; c22 += s2 * v[offset + 22]; c23 += s2 * v[offset + 23]
-        c24 += s2 * v[offset + 24]; c25 += s2 * v[offset + 25]; c26 += s2 * v[offset + 26]; c27 += s2 * v[offset + 27]
-        c28 += s2 * v[offset + 28]; c29 += s2 * v[offset + 29]; c30 += s2 * v[offset + 30]; c31 += s2 * v[offset + 31]
-    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = a0, a1, a2, a3, a4, a5, a6, a7
-    out[8], out[9], out[10], out[11], out[12], out[13], out[14], out[15] = a8, a9, a10, a11, a12, a13, a14, a15
-    out[16], out[17], out[18], out[19], out[20], out[21], out[22], out[23] = a16, a17, a18, a19, a20, a21, a22, a23
-    out[24], out[25], out[26], out[27], out[28], out[29], out[30], out[31] = a24, a25, a26, a27, a28, a29, a30, a31
-    out2[0], out2[1], out2[2], out2[3], out2[4], out2[5], out2[6], out2[7] = c0, c1, c2, c3, c4, c5, c6, c7
-    out2[8], out2[9], out2[10], out2[11], out2[12], out2[13], out2[14], out2[15] = c8, c9, c10, c11, c12, c13, c14, c15
-    out2[16], out2[17], out2[18], out2[19], out2[20], out2[21], out2[22], out2[23] = c16, c17, c18, c19, c20, c21, c22, c23
-    out2[24], out2[25], out2[26], out2[27], out2[28], out2[29], out2[30], out2[31] = c24, c25, c26, c27, c28, c29, c30, c31
+        a0 += s * V[r, offset + 0]; a1 += s * V[r, offset + 1]; a2 += s * V[r, offset + 2]; a3 += s * V[r, offset + 3]
+        a4 += s * V[r, offset + 4]; a5 += s * V[r, offset + 5]; a6 += s * V[r, offset + 6]; a7 += s * V[r, offset + 7]
+        a8 += s * V[r, offset + 8]; a9 += s * V[r, offset + 9]; a10 += s * V[r, offset + 10]; a11 += s * V[r, offset + 11]
+        a12 += s * V[r, offset + 12]; a13 += s * V[r, offset + 13]; a14 += s * V[r, offset + 14]; a15 += s * V[r, offset + 15]
+        a16 += s * V[r, offset + 16]; a17 += s * V[r, offset + 17]; a18 += s * V[r, offset + 18]; a19 += s * V[r, offset + 19]
+        a20 += s * V[r, offset + 20]; a21 += s * V[r, offset + 21]; a22 += s * V[r, offset + 22]; a23 += s * V[r, offset + 23]
+        a24 += s * V[r, offset + 24]; a25 += s * V[r, offset + 25]; a26 += s * V[r, offset + 26]; a27 += s * V[r, offset + 27]
+        a28 += s * V[r, offset + 28]; a29 += s * V[r, offset + 29]; a30 += s * V[r, offset + 30]; a31 += s * V[r, offset + 31]
+        c0 += s2 * V[r, offset + 0]; c1 += s2 * V[r, offset + 1]; c2 += s2 * V[r, offset + 2]; c3 += s2 * V[r, offset + 3]
+        c4 += s2 * V[r, offset + 4]; c5 += s2 * V[r, offset + 5]; c6 += s2 * V[r, offset + 6]; c7 += s2 * V[r, offset + 7]
+        c8 += s2 * V[r, offset + 8]; c9 += s2 * V[r, offset + 9]; c10 += s2 * V[r, offset + 10]; c11 += s2 * V[r, offset + 11]
+        c12 += s2 * V[r, offset + 12]; c13 += s2 * V[r, offset + 13]; c14 += s2 * V[r, offset + 14]; c15 += s2 * V[r, offset + 15]
+        c16 += s2 * V[r, offset + 16]; c17 += s2 * V[r, offset + 17]; c18 += s2 * V[r, offset + 18]; c19 += s2 * V[r, offset + 19]
+        c20 += s2 * V[r, offset + 20]; c21 += s2 * V[r, offset + 21]; c22 += s2 * V[r, offset + 22]; c23 += s2 * V[r, offset + 23]
+        c24 += s2 * V[r, offset + 24]; c25 += s2 * V[r, offset + 25]; c26 += s2 * V[r, offset + 26]; c27 += s2 * V[r, offset + 27]
+        c28 += s2 * V[r, offset + 28]; c29 += s2 * V[r, offset + 29]; c30 += s2 * V[r, offset + 30]; c31 += s2 * V[r, offset + 31]
+    out[offset + 0], out[offset + 1], out[offset + 2], out[offset + 3], out[offset + 4], out[offset + 5], out[offset + 6], out[offset + 7] = a0, a1, a2, a3, a4, a5, a6, a7
+    out[offset + 8], out[offset + 9], out[offset + 10], out[offset + 11], out[offset + 12], out[offset + 13], out[offset + 14], out[offset + 15] = a8, a9, a10, a11, a12, a13, a14, a15
+    out[offset + 16], out[offset + 17], out[offset + 18], out[offset + 19], out[offset + 20], out[offset + 21], out[offset + 22], out[offset + 23] = a16, a17, a18, a19, a20, a21, a22, a23
+    out[offset + 24], out[offset + 25], out[offset + 26], out[offset + 27], out[offset + 28], out[offset + 29], out[offset + 30], out[offset + 31] = a24, a25, a26, a27, a28, a29, a30, a31
+    out2[offset + 0], out2[offset + 1], out2[offset + 2], out2[offset + 3], out2[offset + 4], out2[offset + 5], out2[offset + 6], out2[offset + 7] = c0, c1, c2, c3, c4, c5, c6, c7
+    out2[offset + 8], out2[offset + 9], out2[offset + 10], out2[offset + 11], out2[offset + 12], out2[offset + 13], out2[offset + 14], out2[offset + 15] = c8, c9, c10, c11, c12, c13, c14, c15
+    out2[offset + 16], out2[offset + 17], out2[offset + 18], out2[offset + 19], out2[offset + 20], out2[offset + 21], out2[offset + 22], out2[offset + 23] = c16, c17, c18, c19, c20, c21, c22, c23
+    out2[offset + 24], out2[offset + 25], out2[offset + 26], out2[offset + 27], out2[offset + 28], out2[offset + 29], out2[offset + 30], out2[offset + 31] = c24, c25, c26, c27, c28, c29, c30, c31
 
 
 @njit(cache=True, inline="always")
@@ -153,7 +152,7 @@ def _sums2(S, S2, V, count, init, init2, out, out2, width):
     one (an odd row is computed twice, written twice with the same numbers: init is read first)."""
     j = 0
     while j + 32 <= width:
-        _sum32x2(S, S2, V, j, count, init[j:j + 32], init2[j:j + 32], out[j:j + 32], out2[j:j + 32])
+        _sum32x2(S, S2, V, j, count, init, init2, out, out2)
         j += 32
     while j < width:
         acc, acc2 = init[j], init2[j]
@@ -175,23 +174,23 @@ def _transpose(W, fan_in, fan_out, wt):
 
 
 @njit(cache=True, inline="always")
-def _sum4x4(X0, X1, X2, X3, V, count, init, out0, out1, out2, out3):
-    """Four rows of four outputs: ``out_i[j] = init[j] + sum_r X_i[r] V[r, j]`` (V four wide)."""
+def _sum4x4(X, r0, r1, r2, r3, V, count, init, Y):
+    """Four rows of four outputs: ``Y[i, j] = init[j] + sum_r X[r_i, r] V[r, j]`` (V four wide)."""
     a0, a1, a2, a3 = init[0], init[1], init[2], init[3]
     c0, c1, c2, c3 = init[0], init[1], init[2], init[3]
     e0, e1, e2, e3 = init[0], init[1], init[2], init[3]
     g0, g1, g2, g3 = init[0], init[1], init[2], init[3]
     for r in range(count):
-        v = V[r]
-        s, s1, s2, s3 = X0[r], X1[r], X2[r], X3[r]
-        a0 += s * v[0]; a1 += s * v[1]; a2 += s * v[2]; a3 += s * v[3]
-        c0 += s1 * v[0]; c1 += s1 * v[1]; c2 += s1 * v[2]; c3 += s1 * v[3]
-        e0 += s2 * v[0]; e1 += s2 * v[1]; e2 += s2 * v[2]; e3 += s2 * v[3]
-        g0 += s3 * v[0]; g1 += s3 * v[1]; g2 += s3 * v[2]; g3 += s3 * v[3]
-    out0[0], out0[1], out0[2], out0[3] = a0, a1, a2, a3
-    out1[0], out1[1], out1[2], out1[3] = c0, c1, c2, c3
-    out2[0], out2[1], out2[2], out2[3] = e0, e1, e2, e3
-    out3[0], out3[1], out3[2], out3[3] = g0, g1, g2, g3
+        v0, v1, v2, v3 = V[r, 0], V[r, 1], V[r, 2], V[r, 3]
+        s, s1, s2, s3 = X[r0, r], X[r1, r], X[r2, r], X[r3, r]
+        a0 += s * v0; a1 += s * v1; a2 += s * v2; a3 += s * v3
+        c0 += s1 * v0; c1 += s1 * v1; c2 += s1 * v2; c3 += s1 * v3
+        e0 += s2 * v0; e1 += s2 * v1; e2 += s2 * v2; e3 += s2 * v3
+        g0 += s3 * v0; g1 += s3 * v1; g2 += s3 * v2; g3 += s3 * v3
+    Y[0, 0], Y[0, 1], Y[0, 2], Y[0, 3] = a0, a1, a2, a3
+    Y[1, 0], Y[1, 1], Y[1, 2], Y[1, 3] = c0, c1, c2, c3
+    Y[2, 0], Y[2, 1], Y[2, 2], Y[2, 3] = e0, e1, e2, e3
+    Y[3, 0], Y[3, 1], Y[3, 2], Y[3, 3] = g0, g1, g2, g3
 
 
 @njit(cache=True)
@@ -209,13 +208,11 @@ def _narrow_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
     while b < count:
         rows = min(4, count - b)
         last = b + rows - 1
-        _sum4x4(h_in[b], h_in[min(b + 1, last)], h_in[min(b + 2, last)], h_in[last], W4, fan_in, bias4,
-                y4[0], y4[1], y4[2], y4[3])
+        _sum4x4(h_in, b, min(b + 1, last), min(b + 2, last), last, W4, fan_in, bias4, y4)
         for i in range(rows):
-            y = h_out[b + i]
             for o in range(fan_out):
                 value = y4[i, o]
-                y[o] = 0 if relu and value < 0 else value
+                h_out[b + i, o] = 0 if relu and value < 0 else value
         b += 4
 
 
@@ -306,7 +303,7 @@ def forward(theta, layout, acts, count, wt):
     return acts[L]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _policy_into(out, count, m, mu_scale, u, u_row0):
     """``u[u_row0 + b, j] = mu_scale tanh(out[b, 1 + j])`` in the network's precision, as float64."""
     for b in range(count):
@@ -442,9 +439,12 @@ def updates(theta, target, adam_m, adam_v, steps, layout, m, S, U, R, S_next, te
     E, B = S.shape[0], S.shape[1]
     losses = np.empty(E)
     for i in prange(E):
-        work = update_work(layout, B, theta[i])
-        losses[i] = learner_update(theta[i], target[i], adam_m[i], adam_v[i], steps[i:i + 1], layout, m, S[i], U[i],
-                                   R[i], S_next[i], terminal[i], hp, hp64, clip_on, work)
+        th, tg, am, av, st = theta[i].copy(), target[i].copy(), adam_m[i].copy(), adam_v[i].copy(), steps[i:i + 1].copy()
+        lay, h, h64 = layout.copy(), hp.copy(), hp64.copy()
+        work = update_work(lay, B, th)
+        losses[i] = learner_update(th, tg, am, av, st, lay, m, S[i].copy(), U[i].copy(), R[i].copy(),
+                                   S_next[i].copy(), terminal[i].copy(), h, h64, clip_on, work)
+        theta[i], target[i], adam_m[i], adam_v[i], steps[i] = th, tg, am, av, st[0]
     return losses
 
 
@@ -457,55 +457,84 @@ def heads(theta, layout, states):
     out = np.empty((E, G, O), theta.dtype)
     chunk = 64
     for i in prange(E):
-        work = update_work(layout, chunk, theta[i])
+        th, lay = theta[i].copy(), layout.copy()
+        work = update_work(lay, chunk, th)
         acts, wt = work[0], work[5]
         for start in range(0, G, chunk):
             count = min(chunk, G - start)
             for b in range(count):
                 for j in range(n):
                     acts[0, b, j] = states[i, start + b, j]
-            result = forward(theta[i], layout, acts, count, wt)
+            result = forward(th, lay, acts, count, wt)
             for b in range(count):
                 for o in range(O):
                     out[i, start + b, o] = result[b, o]
     return out
 
 
+@njit(cache=True, parallel=True)
+def policies(theta, layout, m, mu_scale, states):
+    """The greedy policy ``mu(s) = mu_scale tanh(.)`` of E learners for float32 states (E, B, n),
+    as float64 inputs (E, B, m): the arithmetic of :func:`behaviours` and :func:`greedy_loops`,
+    whose inputs for a state do not depend on the other states evaluated with it."""
+    E, B, n = states.shape
+    u = np.empty((E, B, m))
+    chunk = 64
+    for i in prange(E):
+        th, lay = theta[i].copy(), layout.copy()
+        work = update_work(lay, chunk, th)
+        acts, wt = work[0], work[5]
+        mine = np.empty((B, m))
+        for start in range(0, B, chunk):
+            count = min(chunk, B - start)
+            for b in range(count):
+                for j in range(n):
+                    acts[0, b, j] = states[i, start + b, j]
+            out = forward(th, lay, acts, count, wt)
+            _policy_into(out, count, m, mu_scale, mine, start)
+        u[i] = mine
+    return u
+
+
 # ---------------------------------------------------------------------------------------- the loops
 @njit(cache=True, inline="always")
-def _phi(x, center, low, high, s):
-    """Eq. (5): ``s = x - center`` and whether x is in D (NaN is outside; s is zero outside)."""
-    n = x.shape[0]
+def _phi(X, row, center, low, high, S):
+    """Eq. (5) for ``X[row]``: ``S[row] = X[row] - center`` and whether it is in D (NaN is outside;
+    S[row] is zero outside)."""
+    n = X.shape[1]
     inside = True
     for j in range(n):
-        if not (x[j] >= low[j] and x[j] <= high[j]):
+        if not (X[row, j] >= low[j] and X[row, j] <= high[j]):
             inside = False
     for j in range(n):
-        s[j] = x[j] - center[j] if inside else 0.0
+        S[row, j] = X[row, j] - center[j] if inside else 0.0
     return inside
 
 
 @njit(cache=True, inline="always")
-def _reward(s, u, s_next, inside_next, M1, M2, q):
-    """Eq. (6) for one transition."""
+def _reward(S, S_next, row, U, u_row, inside_next, M1, M2, q):
+    """Eq. (6) for the transition ``S[row] -> S_next[row]`` under ``U[u_row]``."""
     if not inside_next:
         return -q
-    n, m = s.shape[0], u.shape[0]
+    n, m = S.shape[1], U.shape[1]
     quad_s = 0.0
     for j in range(n):
         acc = 0.0
         for i in range(n):
-            acc += (s_next[i] - s[i]) * M1[i, j]
-        quad_s += acc * (s_next[j] - s[j])
+            acc += (S_next[row, i] - S[row, i]) * M1[i, j]
+        quad_s += acc * (S_next[row, j] - S[row, j])
     quad_u = 0.0
     for j in range(m):
         acc = 0.0
         for i in range(m):
-            acc += u[i] * M2[i, j]
-        quad_u += acc * u[j]
+            acc += U[u_row, i] * M2[i, j]
+        quad_u += acc * U[u_row, j]
     return -quad_s - quad_u
 
 
+# Inside the parallel loops every array a learner's work touches is its own (copies of the shared
+# weights and constants, written back at the end): numba counts references to arrays with atomic
+# operations, and two threads counting on one shared array would take turns for its cache line.
 @njit(cache=True, parallel=True)
 def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_on,
                buffer, size, position, capacity, x0, delta, replay_draws,
@@ -524,79 +553,85 @@ def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_o
     stored = np.zeros(E, np.int64)
     loss_sum = np.zeros(E)
     loss_count = np.zeros(E, np.int64)
-    L = layout.shape[0]
     for i in prange(E):
-        th, tg, am, av = theta[i], target[i], adam_m[i], adam_v[i]
-        step = steps[i:i + 1]
-        work = update_work(layout, batch, th)
-        policy_work = update_work(layout, 1, th)
+        th, tg, am, av = theta[i].copy(), target[i].copy(), adam_m[i].copy(), adam_v[i].copy()
+        step = steps[i:i + 1].copy()
+        lay, h, h64 = layout.copy(), hp.copy(), hp64.copy()
+        pars, pc, c, lo, hi, m1, m2 = (params.copy(), plant_center.copy(), center.copy(), low.copy(), high.copy(),
+                                       M1.copy(), M2.copy())
+        noise = delta[:, i, :].copy()
+        draws = replay_draws[i].copy()
+        work = update_work(lay, batch, th)
+        policy_work = update_work(lay, 1, th)
         policy_acts, policy_wt = policy_work[0], policy_work[5]
         Sb = np.empty((batch, n), th.dtype)
         Ub = np.empty((batch, m), th.dtype)
         Rb = np.empty(batch, th.dtype)
         Sn = np.empty((batch, n), th.dtype)
         Tb = np.empty(batch, np.bool_)
-        x, x_next, s, s_next = x0[i].copy(), np.empty(n), np.empty(n), np.empty(n)
-        u, mu = np.zeros(m), np.zeros((1, m))
-        plant_work = np.empty(n)
+        x = x0[i:i + 1].copy()                    # (1, n): the state, and below its successor
+        x_next, s, s_next = np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
+        u, mu = np.zeros((1, m)), np.zeros((1, m))
         ring = buffer[i]
-        draws = replay_draws[i]
-        inside = _phi(x, center, low, high, s)
+        held, slot_next = size[i], position[i]
+        rewards, count, losses, updates = 0.0, 0, 0.0, 0
+        inside = _phi(x, 0, c, lo, hi, s)
         update = 0
         for k in range(K):                                              # line 8
             if k % kp == 0:                                              # line 9
                 for _ in range(I):                                       # line 10
-                    held = size[i]
                     if held >= learning_starts:
                         for b in range(batch):                           # line 11
                             slot = int(draws[update, b] * held)
                             if slot >= held:
                                 slot = held - 1
-                            row = ring[slot]
                             for j in range(n):
-                                Sb[b, j] = row[j]
-                                Sn[b, j] = row[n + m + 1 + j]
+                                Sb[b, j] = ring[slot, j]
+                                Sn[b, j] = ring[slot, n + m + 1 + j]
                             for j in range(m):
-                                Ub[b, j] = row[n + j]
-                            Rb[b] = row[n + m]
-                            Tb[b] = row[2 * n + m + 1] > 0.5
-                        loss_sum[i] += learner_update(th, tg, am, av, step, layout, m, Sb, Ub, Rb, Sn, Tb, hp,
-                                                      hp64, clip_on, work)
-                        loss_count[i] += 1
+                                Ub[b, j] = ring[slot, n + j]
+                            Rb[b] = ring[slot, n + m]
+                            Tb[b] = ring[slot, 2 * n + m + 1] > 0.5
+                        losses += learner_update(th, tg, am, av, step, lay, m, Sb, Ub, Rb, Sn, Tb, h, h64, clip_on,
+                                                 work)
+                        updates += 1
                     update += 1
             if inside:                                                   # line 19, u = mu(s) + delta
                 for j in range(n):
-                    policy_acts[0, 0, j] = s[j]
-                out = forward(th, layout, policy_acts, 1, policy_wt)
-                _policy_into(out, 1, m, hp[2], mu, 0)
+                    policy_acts[0, 0, j] = s[0, j]
+                out = forward(th, lay, policy_acts, 1, policy_wt)
+                _policy_into(out, 1, m, h[2], mu, 0)
                 for j in range(m):
-                    u[j] = mu[0, j] + delta[k, i, j]
+                    u[0, j] = mu[0, j] + noise[k, j]
             else:                                                        # line 26: no input outside D
                 for j in range(m):
-                    u[j] = 0.0
-            plant_step(kind, params, rescaled, plant_center, scale, x, u, x_next, plant_work)  # lines 20–21
-            inside_next = _phi(x_next, center, low, high, s_next)         # line 22
+                    u[0, j] = 0.0
+            plant_step(kind, pars, rescaled, pc, scale, x, u, x_next, 0)  # lines 20–21
+            inside_next = _phi(x_next, 0, c, lo, hi, s_next)              # line 22
             if inside:
-                r = _reward(s, u, s_next, inside_next, M1, M2, q)        # line 23
-                slot = position[i]                                       # line 24
-                row = ring[slot]
+                r = _reward(s, s_next, 0, u, 0, inside_next, m1, m2, q)  # line 23
+                slot = slot_next                                         # line 24
                 for j in range(n):
-                    row[j] = s[j]
-                    row[n + m + 1 + j] = s_next[j]
+                    ring[slot, j] = s[0, j]
+                    ring[slot, n + m + 1 + j] = s_next[0, j]
                 for j in range(m):
-                    row[n + j] = u[j]
-                row[n + m] = r
-                row[2 * n + m + 1] = 0.0 if inside_next else 1.0
-                position[i] = (slot + 1) % capacity
-                if size[i] < capacity:
-                    size[i] += 1
-                reward_sum[i] += r
-                stored[i] += 1
+                    ring[slot, n + j] = u[0, j]
+                ring[slot, n + m] = r
+                ring[slot, 2 * n + m + 1] = 0.0 if inside_next else 1.0
+                slot_next = (slot + 1) % capacity
+                if held < capacity:
+                    held += 1
+                rewards += r
+                count += 1
             for j in range(n):                                           # line 28
-                x[j] = x_next[j]
-                s[j] = s_next[j]
+                x[0, j] = x_next[0, j]
+                s[0, j] = s_next[0, j]
             inside = inside_next
-        x_final[i] = x
+        theta[i], target[i], adam_m[i], adam_v[i] = th, tg, am, av
+        steps[i] = step[0]
+        size[i], position[i] = held, slot_next
+        x_final[i] = x[0]
+        reward_sum[i], stored[i], loss_sum[i], loss_count[i] = rewards, count, losses, updates
     return x_final, reward_sum, stored, loss_sum, loss_count
 
 
@@ -615,21 +650,24 @@ def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, 
     reward_sum = np.zeros((E, B))
     transitions = np.zeros((E, B), np.int64)
     for i in prange(E):
-        th = theta[i]
-        work = update_work(layout, B, th)
+        th, lay = theta[i].copy(), layout.copy()
+        pars, pc, c, lo, hi, m1, m2 = (params.copy(), plant_center.copy(), center.copy(), low.copy(), high.copy(),
+                                       M1.copy(), M2.copy())
+        work = update_work(lay, B, th)
         acts, wt = work[0], work[5]
         x = starts[i].copy()
         x_next = np.empty((B, n))
         s = np.zeros((B, n))
         s_next = np.zeros((B, n))
         inside = np.zeros(B, np.bool_)
-        inside_next = np.zeros(B, np.bool_)
         rows = np.empty(B, np.int64)
         mu = np.zeros((B, m))
         u = np.zeros((B, m))
-        plant_work = np.empty(n)
+        sums = np.zeros(B)
+        counts = np.zeros(B, np.int64)
+        moves = np.zeros(B)
         for b in range(B):
-            inside[b] = _phi(x[b], center, low, high, s[b])
+            inside[b] = _phi(x, b, c, lo, hi, s)
         for k in range(K):
             count = 0
             for b in range(B):
@@ -641,32 +679,30 @@ def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, 
                 for j in range(m):
                     u[b, j] = 0.0
             if count:
-                out = forward(th, layout, acts, count, wt)
+                out = forward(th, lay, acts, count, wt)
                 _policy_into(out, count, m, mu_scale, mu, 0)
-                for c in range(count):
+                for r in range(count):
                     for j in range(m):
-                        value = mu[c, j]
-                        u[rows[c], j] = value if math.isfinite(value) else 0.0
+                        value = mu[r, j]
+                        u[rows[r], j] = value if math.isfinite(value) else 0.0
             for b in range(B):
-                plant_step(kind, params, rescaled, plant_center, scale, x[b], u[b], x_next[b], plant_work)
-                inside_next[b] = _phi(x_next[b], center, low, high, s_next[b])
+                plant_step(kind, pars, rescaled, pc, scale, x, u, x_next, b)
+                inside_next = _phi(x_next, b, c, lo, hi, s_next)
                 if inside[b]:
-                    reward_sum[i, b] += _reward(s[b], u[b], s_next[b], inside_next[b], M1, M2, q)
-                    transitions[i, b] += 1
+                    sums[b] += _reward(s, s_next, b, u, b, inside_next, m1, m2, q)
+                    counts[b] += 1
                 if k == K - 1:
                     move = 0.0
                     for j in range(n):
                         move = max(move, abs(x_next[b, j] - x[b, j]))
-                    last_move[i, b] = move
+                    moves[b] = move
                 for j in range(n):
                     x[b, j] = x_next[b, j]
                     s[b, j] = s_next[b, j]
-                inside[b] = inside_next[b]
-        for b in range(B):
-            for j in range(n):
-                final_state[i, b, j] = x[b, j]
-            for j in range(m):
-                final_input[i, b, j] = u[b, j]
+                inside[b] = inside_next
+        final_state[i] = x
+        final_input[i] = u
+        last_move[i], reward_sum[i], transitions[i] = moves, sums, counts
     return final_state, final_input, last_move, reward_sum, transitions
 
 

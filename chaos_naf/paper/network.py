@@ -244,8 +244,8 @@ class NAFEnsemble:
         """A new ensemble of copies of the learners ``rows`` (learner ``rows[j]`` in row j), which
         computes the same numbers for each of them (every learner's product is a matrix of its own)."""
         rows = [int(r) for r in rows]
-        return NAFEnsemble.from_params([p.detach()[rows] for p in self.params], self.state_dim, self.input_dim,
-                                       self.hidden, self.mu_scale, self.device)
+        return type(self).from_params([p.detach()[rows] for p in self.params], self.state_dim, self.input_dim,
+                                      self.hidden, self.mu_scale, self.device)
 
     def reinitialise(self, rows: Sequence[int], generators: Sequence[np.random.Generator]) -> None:
         """Draw fresh starting weights for the learners ``rows``, learner ``rows[j]`` from

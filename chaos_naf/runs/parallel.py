@@ -1,7 +1,9 @@
-"""Training on several cores: the greedy evaluations in a second process, and the learners split
-into chunks.
+"""Training on several cores.
 
-Two exact ways to use more than one core, both bitwise the result of one process:
+On the compiled engine (the default) one training uses every core by itself: its kernels run the
+learners in parallel threads (:func:`~chaos_naf.paper.compiled.kernel_threads`), each learner's
+numbers its own. The reference engine (torch) has two exact ways to use more than one core, both
+bitwise the result of one process:
 
 * **the evaluation beside the training** (:class:`EvaluationProcess`): the greedy evaluation after
   a behaviour needs only a copy of the weights, so a second process computes it while the next
@@ -14,7 +16,9 @@ Two exact ways to use more than one core, both bitwise the result of one process
 :func:`train_in_parallel` uses both: ``workers // 2`` chunks, each training beside its evaluation
 process, then, for a method with work after training (the bias removal's probes, in the training
 process), ``workers`` chunks of learners for that work. The region is estimated once, before the
-split. A chunk sends its result as flat arrays (:mod:`chaos_naf.runs.result_arrays`).
+split. A chunk sends its result as flat arrays (:mod:`chaos_naf.runs.result_arrays`). The work after
+training (the bias removal's probes, on the network in float64 whatever the engine) is split into
+``workers`` chunks on both engines.
 """
 from __future__ import annotations
 

@@ -16,7 +16,8 @@ import torch
 
 from ..ours.methods import METHODS, Config
 from ..paper.algorithm import HISTORY_KEYS, TrainingResult
-from ..paper.network import NAFEnsemble, tril_size
+from ..paper.compiled import ensemble_for
+from ..paper.network import tril_size
 from ..paper.task import Task
 
 __all__ = ["extra_fields", "result_to_arrays", "result_from_arrays", "check_result_arrays", "merge_arrays",
@@ -99,8 +100,7 @@ def result_from_arrays(arrays: dict, config: Config, task: Task) -> TrainingResu
     meta = json.loads(str(arrays["meta"]))
     n_params = sum(1 for k in arrays if k.startswith("param/"))
     params = [torch.from_numpy(np.array(arrays[f"param/{i}"])) for i in range(n_params)]
-    network = NAFEnsemble.from_params(params, task.system.state_dim, task.system.input_dim, config.hidden,
-                                      config.mu_scale, config.device)
+    network = ensemble_for(config, task.system, params, config.device)
     history = {k.split("/", 1)[1]: np.asarray(v) for k, v in arrays.items() if k.startswith("history/")}
     final = {k.split("/", 1)[1]: np.asarray(v) for k, v in arrays.items() if k.startswith("final/")}
     optional = {name: np.asarray(arrays[name]) for name in ["bias", *extra_fields(kind)] if name in arrays}
