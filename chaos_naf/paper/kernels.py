@@ -472,27 +472,16 @@ def heads(theta, layout, states):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def policies(theta, layout, m, mu_scale, states):
     """The greedy policy ``mu(s) = mu_scale tanh(.)`` of E learners for float32 states (E, B, n),
     as float64 inputs (E, B, m): the arithmetic of :func:`behaviours` and :func:`greedy_loops`,
     whose inputs for a state do not depend on the other states evaluated with it."""
-    E, B, n = states.shape
+    out = heads(theta, layout, states)
+    E, B = states.shape[0], states.shape[1]
     u = np.empty((E, B, m))
-    chunk = 64
-    for i in prange(E):
-        th, lay = theta[i].copy(), layout.copy()
-        work = update_work(lay, chunk, th)
-        acts, wt = work[0], work[5]
-        mine = np.empty((B, m))
-        for start in range(0, B, chunk):
-            count = min(chunk, B - start)
-            for b in range(count):
-                for j in range(n):
-                    acts[0, b, j] = states[i, start + b, j]
-            out = forward(th, lay, acts, count, wt)
-            _policy_into(out, count, m, mu_scale, mine, start)
-        u[i] = mine
+    for i in range(E):
+        _policy_into(out[i], B, m, mu_scale, u[i], 0)
     return u
 
 
