@@ -198,7 +198,7 @@ def _start_times(tree: Path) -> dict:
     cache = Path(tempfile.mkdtemp(prefix="chaos_naf-numba-"))
     script = ("import time; t = time.perf_counter(); import chaos_naf; "
               "from chaos_naf import Config, train; "
-              "train(Config(behaviours=1, steps_per_behaviour=200, observe_initial=200, observe_steps=200, "
+              "train(Config(behaviours=1, steps_per_behaviour=200, observe_initial=2000, observe_steps=2000, "
               "eval_starts=1, final_eval_starts=1), [0], progress=False); print(time.perf_counter() - t)")
     env = {**os.environ, "PYTHONPATH": str(tree), "NUMBA_CACHE_DIR": str(cache)}
     times = {}
@@ -259,9 +259,9 @@ def _rows(figures: dict) -> list[tuple[str, float, str]]:
                          f"{figures['update_flops_E100'] / ms / 1e6:.0f} GFLOP/s of {peak * threads:.0f})", ms, "ms"))
         for threads in (1, 2):
             us = figures[f"step_E100_threads{threads}_us"]
-            rows.append((f"compiled: step of 100 learners in D, {threads} thread(s) "
-                         f"({figures['step_flops_E100'] / 1e3:.0f} kFLOP of policy, "
-                         f"{figures['step_flops_E100'] / us / 1e3:.1f} GFLOP/s)", us, "us"))
+            rows.append((f"compiled: step of 100 untrained learners started in D, {threads} thread(s) "
+                         f"({100 * figures['step_E100_inside_share']:.0f} % of steps in D; policy "
+                         f"{figures['step_flops_E100'] / 1e3:.0f} kFLOP a step in D)", us, "us"))
         for threads in (1, 2):
             for E in (1, 10, 100, 1000):
                 rows.append((f"compiled: behaviour + evaluation, K = 2000, E = {E}, {threads} thread(s)",
@@ -316,12 +316,12 @@ def main(argv=None) -> int:
                        check=True, capture_output=True)
         trees = {args.against: worktree, **trees}
     try:
+        starts = {name: _start_times(tree) for name, tree in trees.items()
+                  if not args.quick and (tree / "chaos_naf" / "paper" / "kernels.py").is_file()}
         rounds = {name: [] for name in trees}
         for r in range(args.repeat):
             for name, tree in trees.items():
                 rounds[name].append(_run_in(tree, args, args.protocol if r == 0 else 0))
-        starts = {name: _start_times(tree) for name, tree in trees.items()
-                  if not args.quick and (tree / "chaos_naf" / "paper" / "kernels.py").is_file()}
     finally:
         if worktree is not None:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
