@@ -165,8 +165,6 @@ class Learners:
     reference engine, torch; :class:`~chaos_naf.paper.compiled.CompiledLearners` is the compiled
     one, with the same interface (:func:`make_learners` chooses)."""
 
-    engine = "reference"
-
     def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
         self.config, self.task, self.streams = config, task, list(streams)
         self.seeds = [s.seed for s in self.streams]

@@ -56,7 +56,7 @@ def resolve_engine(config: AlgorithmConfig, system: ControlledMap) -> tuple[str,
 @contextmanager
 def kernel_threads(count: int | None):
     """Run the kernels on ``count`` threads inside the block (None: as they are), then restore."""
-    from . import kernels
+    from . import kernels  # noqa: F401 - numba's threading layer is chosen there, before numba starts
 
     if count is None:
         yield
@@ -69,7 +69,6 @@ def kernel_threads(count: int | None):
         yield
     finally:
         numba.set_num_threads(previous)
-    del kernels
 
 
 def param_layout(widths: Sequence[int]) -> np.ndarray:
@@ -101,8 +100,6 @@ class CompiledLearners:
     step counts, the replay rings (E, slots, 2n + m + 2) float32, and each learner's streams
     (``seeds``, changed by :meth:`restart`). ``network`` is a :class:`NAFEnsemble` copy of the
     weights (for results and controllers)."""
-
-    engine = "compiled"
 
     def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence, dtype=np.float32):
         from . import kernels

@@ -29,7 +29,6 @@ import os
 os.environ.setdefault("NUMBA_SLP_VECTORIZE", "1")      # the vectoriser for the small dense layers
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")  # no OpenMP: it would change torch's threads
 
-import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
@@ -694,7 +693,3 @@ def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, 
         last_move[i], reward_sum[i], transitions[i] = moves, sums, counts
     return final_state, final_input, last_move, reward_sum, transitions
 
-
-def threads() -> int:
-    """The threads the kernels run on (``numba.get_num_threads``)."""
-    return numba.get_num_threads()
