@@ -32,6 +32,10 @@ os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")  # no OpenMP: it wou
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
+# Every kernel is compiled with numpy's error model: a float division is IEEE's (no Python
+# ZeroDivisionError check, whose branch would keep LLVM from vectorising Adam's loop), which gives
+# the same numbers for every divisor that is not zero.
+
 __all__ = ["GUMOWSKI_MIRA", "HENON", "LOGISTIC", "HP_NAMES", "forward", "learner_update", "updates",
            "behaviours", "greedy_loops", "heads", "plant_steps"]
 
@@ -44,12 +48,12 @@ HP_NAMES = ("gamma", "td_target_clip", "mu_scale", "learning_rate", "beta1", "be
 
 
 # ------------------------------------------------------------------------------------------ plants
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _gm_f1(x, eta, c):
     return eta * x + c - c / (1.0 + x * x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _plant_raw(kind, params, x0, x1, u0, Y, row):
     """The map at the state (x0, x1) (x1 unused for one dimension) and input u0, into ``Y[row]``."""
     if kind == GUMOWSKI_MIRA:
@@ -67,7 +71,7 @@ def _plant_raw(kind, params, x0, x1, u0, Y, row):
         Y[row, 0] = r * x0 * (1.0 - x0) + g * u0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def plant_step(kind, params, rescaled, center, scale, X, U, Y, row):
     """``Y[row] = F(X[row], U[row])`` (the maps the kernels know have one input and at most two
     states); with ``rescaled``, in units ``z = (x - center) / scale``."""
@@ -84,7 +88,7 @@ def plant_step(kind, params, rescaled, center, scale, X, U, Y, row):
             Y[row, i] = (Y[row, i] - center[i]) / scale
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def plant_steps(kind, params, rescaled, center, scale, x, u):
     """The plant for N states at once (the test against the numpy maps)."""
     out = np.empty_like(x)
@@ -99,52 +103,57 @@ def plant_steps(kind, params, rescaled, center, scale, x, u):
 # each comes in pairs of rows that share V (two states, two inputs, two weight rows). Written with
 # scalar accumulators, 32 per row and two rows at a time, which the SLP vectoriser packs into eight
 # vector registers: eight independent chains hide the adder's latency, and no sum is reordered.
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _relu(value, relu):
     """ReLU where ``relu`` (a select: NaN stays NaN, as torch's)."""
     return 0 if relu and value < 0 else value
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _sum32x2(S, S2, V, offset, count, init, init2, out, out2):
-    a0, a1, a2, a3, a4, a5, a6, a7 = init[offset + 0], init[offset + 1], init[offset + 2], init[offset + 3], init[offset + 4], init[offset + 5], init[offset + 6], init[offset + 7]
-    a8, a9, a10, a11, a12, a13, a14, a15 = init[offset + 8], init[offset + 9], init[offset + 10], init[offset + 11], init[offset + 12], init[offset + 13], init[offset + 14], init[offset + 15]
-    a16, a17, a18, a19, a20, a21, a22, a23 = init[offset + 16], init[offset + 17], init[offset + 18], init[offset + 19], init[offset + 20], init[offset + 21], init[offset + 22], init[offset + 23]
-    a24, a25, a26, a27, a28, a29, a30, a31 = init[offset + 24], init[offset + 25], init[offset + 26], init[offset + 27], init[offset + 28], init[offset + 29], init[offset + 30], init[offset + 31]
-    c0, c1, c2, c3, c4, c5, c6, c7 = init2[offset + 0], init2[offset + 1], init2[offset + 2], init2[offset + 3], init2[offset + 4], init2[offset + 5], init2[offset + 6], init2[offset + 7]
-    c8, c9, c10, c11, c12, c13, c14, c15 = init2[offset + 8], init2[offset + 9], init2[offset + 10], init2[offset + 11], init2[offset + 12], init2[offset + 13], init2[offset + 14], init2[offset + 15]
-    c16, c17, c18, c19, c20, c21, c22, c23 = init2[offset + 16], init2[offset + 17], init2[offset + 18], init2[offset + 19], init2[offset + 20], init2[offset + 21], init2[offset + 22], init2[offset + 23]
-    c24, c25, c26, c27, c28, c29, c30, c31 = init2[offset + 24], init2[offset + 25], init2[offset + 26], init2[offset + 27], init2[offset + 28], init2[offset + 29], init2[offset + 30], init2[offset + 31]
+    i1 = init[offset:offset + 32]
+    i2 = init2[offset:offset + 32]
+    a0, a1, a2, a3, a4, a5, a6, a7 = i1[0], i1[1], i1[2], i1[3], i1[4], i1[5], i1[6], i1[7]
+    a8, a9, a10, a11, a12, a13, a14, a15 = i1[8], i1[9], i1[10], i1[11], i1[12], i1[13], i1[14], i1[15]
+    a16, a17, a18, a19, a20, a21, a22, a23 = i1[16], i1[17], i1[18], i1[19], i1[20], i1[21], i1[22], i1[23]
+    a24, a25, a26, a27, a28, a29, a30, a31 = i1[24], i1[25], i1[26], i1[27], i1[28], i1[29], i1[30], i1[31]
+    c0, c1, c2, c3, c4, c5, c6, c7 = i2[0], i2[1], i2[2], i2[3], i2[4], i2[5], i2[6], i2[7]
+    c8, c9, c10, c11, c12, c13, c14, c15 = i2[8], i2[9], i2[10], i2[11], i2[12], i2[13], i2[14], i2[15]
+    c16, c17, c18, c19, c20, c21, c22, c23 = i2[16], i2[17], i2[18], i2[19], i2[20], i2[21], i2[22], i2[23]
+    c24, c25, c26, c27, c28, c29, c30, c31 = i2[24], i2[25], i2[26], i2[27], i2[28], i2[29], i2[30], i2[31]
     for r in range(count):
+        v = V[r, offset:offset + 32]
         s = S[r]
         s2 = S2[r]
-        a0 += s * V[r, offset + 0]; a1 += s * V[r, offset + 1]; a2 += s * V[r, offset + 2]; a3 += s * V[r, offset + 3]
-        a4 += s * V[r, offset + 4]; a5 += s * V[r, offset + 5]; a6 += s * V[r, offset + 6]; a7 += s * V[r, offset + 7]
-        a8 += s * V[r, offset + 8]; a9 += s * V[r, offset + 9]; a10 += s * V[r, offset + 10]; a11 += s * V[r, offset + 11]
-        a12 += s * V[r, offset + 12]; a13 += s * V[r, offset + 13]; a14 += s * V[r, offset + 14]; a15 += s * V[r, offset + 15]
-        a16 += s * V[r, offset + 16]; a17 += s * V[r, offset + 17]; a18 += s * V[r, offset + 18]; a19 += s * V[r, offset + 19]
-        a20 += s * V[r, offset + 20]; a21 += s * V[r, offset + 21]; a22 += s * V[r, offset + 22]; a23 += s * V[r, offset + 23]
-        a24 += s * V[r, offset + 24]; a25 += s * V[r, offset + 25]; a26 += s * V[r, offset + 26]; a27 += s * V[r, offset + 27]
-        a28 += s * V[r, offset + 28]; a29 += s * V[r, offset + 29]; a30 += s * V[r, offset + 30]; a31 += s * V[r, offset + 31]
-        c0 += s2 * V[r, offset + 0]; c1 += s2 * V[r, offset + 1]; c2 += s2 * V[r, offset + 2]; c3 += s2 * V[r, offset + 3]
-        c4 += s2 * V[r, offset + 4]; c5 += s2 * V[r, offset + 5]; c6 += s2 * V[r, offset + 6]; c7 += s2 * V[r, offset + 7]
-        c8 += s2 * V[r, offset + 8]; c9 += s2 * V[r, offset + 9]; c10 += s2 * V[r, offset + 10]; c11 += s2 * V[r, offset + 11]
-        c12 += s2 * V[r, offset + 12]; c13 += s2 * V[r, offset + 13]; c14 += s2 * V[r, offset + 14]; c15 += s2 * V[r, offset + 15]
-        c16 += s2 * V[r, offset + 16]; c17 += s2 * V[r, offset + 17]; c18 += s2 * V[r, offset + 18]; c19 += s2 * V[r, offset + 19]
-        c20 += s2 * V[r, offset + 20]; c21 += s2 * V[r, offset + 21]; c22 += s2 * V[r, offset + 22]; c23 += s2 * V[r, offset + 23]
-        c24 += s2 * V[r, offset + 24]; c25 += s2 * V[r, offset + 25]; c26 += s2 * V[r, offset + 26]; c27 += s2 * V[r, offset + 27]
-        c28 += s2 * V[r, offset + 28]; c29 += s2 * V[r, offset + 29]; c30 += s2 * V[r, offset + 30]; c31 += s2 * V[r, offset + 31]
-    out[offset + 0], out[offset + 1], out[offset + 2], out[offset + 3], out[offset + 4], out[offset + 5], out[offset + 6], out[offset + 7] = a0, a1, a2, a3, a4, a5, a6, a7
-    out[offset + 8], out[offset + 9], out[offset + 10], out[offset + 11], out[offset + 12], out[offset + 13], out[offset + 14], out[offset + 15] = a8, a9, a10, a11, a12, a13, a14, a15
-    out[offset + 16], out[offset + 17], out[offset + 18], out[offset + 19], out[offset + 20], out[offset + 21], out[offset + 22], out[offset + 23] = a16, a17, a18, a19, a20, a21, a22, a23
-    out[offset + 24], out[offset + 25], out[offset + 26], out[offset + 27], out[offset + 28], out[offset + 29], out[offset + 30], out[offset + 31] = a24, a25, a26, a27, a28, a29, a30, a31
-    out2[offset + 0], out2[offset + 1], out2[offset + 2], out2[offset + 3], out2[offset + 4], out2[offset + 5], out2[offset + 6], out2[offset + 7] = c0, c1, c2, c3, c4, c5, c6, c7
-    out2[offset + 8], out2[offset + 9], out2[offset + 10], out2[offset + 11], out2[offset + 12], out2[offset + 13], out2[offset + 14], out2[offset + 15] = c8, c9, c10, c11, c12, c13, c14, c15
-    out2[offset + 16], out2[offset + 17], out2[offset + 18], out2[offset + 19], out2[offset + 20], out2[offset + 21], out2[offset + 22], out2[offset + 23] = c16, c17, c18, c19, c20, c21, c22, c23
-    out2[offset + 24], out2[offset + 25], out2[offset + 26], out2[offset + 27], out2[offset + 28], out2[offset + 29], out2[offset + 30], out2[offset + 31] = c24, c25, c26, c27, c28, c29, c30, c31
+        a0 += s * v[0]; a1 += s * v[1]; a2 += s * v[2]; a3 += s * v[3]
+        a4 += s * v[4]; a5 += s * v[5]; a6 += s * v[6]; a7 += s * v[7]
+        a8 += s * v[8]; a9 += s * v[9]; a10 += s * v[10]; a11 += s * v[11]
+        a12 += s * v[12]; a13 += s * v[13]; a14 += s * v[14]; a15 += s * v[15]
+        a16 += s * v[16]; a17 += s * v[17]; a18 += s * v[18]; a19 += s * v[19]
+        a20 += s * v[20]; a21 += s * v[21]; a22 += s * v[22]; a23 += s * v[23]
+        a24 += s * v[24]; a25 += s * v[25]; a26 += s * v[26]; a27 += s * v[27]
+        a28 += s * v[28]; a29 += s * v[29]; a30 += s * v[30]; a31 += s * v[31]
+        c0 += s2 * v[0]; c1 += s2 * v[1]; c2 += s2 * v[2]; c3 += s2 * v[3]
+        c4 += s2 * v[4]; c5 += s2 * v[5]; c6 += s2 * v[6]; c7 += s2 * v[7]
+        c8 += s2 * v[8]; c9 += s2 * v[9]; c10 += s2 * v[10]; c11 += s2 * v[11]
+        c12 += s2 * v[12]; c13 += s2 * v[13]; c14 += s2 * v[14]; c15 += s2 * v[15]
+        c16 += s2 * v[16]; c17 += s2 * v[17]; c18 += s2 * v[18]; c19 += s2 * v[19]
+        c20 += s2 * v[20]; c21 += s2 * v[21]; c22 += s2 * v[22]; c23 += s2 * v[23]
+        c24 += s2 * v[24]; c25 += s2 * v[25]; c26 += s2 * v[26]; c27 += s2 * v[27]
+        c28 += s2 * v[28]; c29 += s2 * v[29]; c30 += s2 * v[30]; c31 += s2 * v[31]
+    o1 = out[offset:offset + 32]
+    o2 = out2[offset:offset + 32]
+    o1[0], o1[1], o1[2], o1[3], o1[4], o1[5], o1[6], o1[7] = a0, a1, a2, a3, a4, a5, a6, a7
+    o1[8], o1[9], o1[10], o1[11], o1[12], o1[13], o1[14], o1[15] = a8, a9, a10, a11, a12, a13, a14, a15
+    o1[16], o1[17], o1[18], o1[19], o1[20], o1[21], o1[22], o1[23] = a16, a17, a18, a19, a20, a21, a22, a23
+    o1[24], o1[25], o1[26], o1[27], o1[28], o1[29], o1[30], o1[31] = a24, a25, a26, a27, a28, a29, a30, a31
+    o2[0], o2[1], o2[2], o2[3], o2[4], o2[5], o2[6], o2[7] = c0, c1, c2, c3, c4, c5, c6, c7
+    o2[8], o2[9], o2[10], o2[11], o2[12], o2[13], o2[14], o2[15] = c8, c9, c10, c11, c12, c13, c14, c15
+    o2[16], o2[17], o2[18], o2[19], o2[20], o2[21], o2[22], o2[23] = c16, c17, c18, c19, c20, c21, c22, c23
+    o2[24], o2[25], o2[26], o2[27], o2[28], o2[29], o2[30], o2[31] = c24, c25, c26, c27, c28, c29, c30, c31
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _sums2(S, S2, V, count, init, init2, out, out2, width):
     """``out[j] = init[j] + sum_{r < count} S[r] V[r, j]`` for ``j < width``, and the same for
     ``S2``: blocks of 32 outputs in :func:`_sum32x2`, the rest one at a time. The two rows may be
@@ -162,7 +171,7 @@ def _sums2(S, S2, V, count, init, init2, out, out2, width):
         j += 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _transpose(W, fan_in, fan_out, wt):
     """``W^T`` (fan_out, fan_in) in the scratch ``wt``."""
     WT = wt[:fan_out * fan_in].reshape((fan_out, fan_in))
@@ -172,77 +181,112 @@ def _transpose(W, fan_in, fan_out, wt):
     return WT
 
 
-@njit(cache=True, inline="always")
-def _sum4x4(X, r0, r1, r2, r3, V, count, init, Y):
-    """Four rows of four outputs: ``Y[i, j] = init[j] + sum_r X[r_i, r] V[r, j]`` (V four wide)."""
-    a0, a1, a2, a3 = init[0], init[1], init[2], init[3]
-    c0, c1, c2, c3 = init[0], init[1], init[2], init[3]
-    e0, e1, e2, e3 = init[0], init[1], init[2], init[3]
-    g0, g1, g2, g3 = init[0], init[1], init[2], init[3]
+@njit(cache=True, inline="always", error_model="numpy")
+def _sums1(S, V, count, init, out, width):
+    """:func:`_sums2` for one row: ``out`` updated along the inputs (LLVM vectorises the loop over
+    the outputs; each output's sum keeps the order of the inputs)."""
+    for j in range(width):
+        out[j] = init[j]
     for r in range(count):
-        v0, v1, v2, v3 = V[r, 0], V[r, 1], V[r, 2], V[r, 3]
+        s, v = S[r], V[r]
+        for j in range(width):
+            out[j] += s * v[j]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _sum4x4(X, r0, r1, r2, r3, V, c0, c1, c2, c3, count, init, Y):
+    """Four rows of four outputs: ``Y[i, j] = init[c_j] + sum_r X[r_i, r] V[r, c_j]``, sixteen chains."""
+    a0, a1, a2, a3 = init[c0], init[c1], init[c2], init[c3]
+    e0, e1, e2, e3 = a0, a1, a2, a3
+    f0, f1, f2, f3 = a0, a1, a2, a3
+    g0, g1, g2, g3 = a0, a1, a2, a3
+    for r in range(count):
+        v0, v1, v2, v3 = V[r, c0], V[r, c1], V[r, c2], V[r, c3]
         s, s1, s2, s3 = X[r0, r], X[r1, r], X[r2, r], X[r3, r]
         a0 += s * v0; a1 += s * v1; a2 += s * v2; a3 += s * v3
-        c0 += s1 * v0; c1 += s1 * v1; c2 += s1 * v2; c3 += s1 * v3
-        e0 += s2 * v0; e1 += s2 * v1; e2 += s2 * v2; e3 += s2 * v3
+        e0 += s1 * v0; e1 += s1 * v1; e2 += s1 * v2; e3 += s1 * v3
+        f0 += s2 * v0; f1 += s2 * v1; f2 += s2 * v2; f3 += s2 * v3
         g0 += s3 * v0; g1 += s3 * v1; g2 += s3 * v2; g3 += s3 * v3
     Y[0, 0], Y[0, 1], Y[0, 2], Y[0, 3] = a0, a1, a2, a3
-    Y[1, 0], Y[1, 1], Y[1, 2], Y[1, 3] = c0, c1, c2, c3
-    Y[2, 0], Y[2, 1], Y[2, 2], Y[2, 3] = e0, e1, e2, e3
+    Y[1, 0], Y[1, 1], Y[1, 2], Y[1, 3] = e0, e1, e2, e3
+    Y[2, 0], Y[2, 1], Y[2, 2], Y[2, 3] = f0, f1, f2, f3
     Y[3, 0], Y[3, 1], Y[3, 2], Y[3, 3] = g0, g1, g2, g3
 
 
-@njit(cache=True)
-def _narrow_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
-    """:func:`_dense_rows` for at most four outputs (the heads): W and the bias padded to four
-    columns (in ``wt``), four rows at a time in four chains of four lanes."""
-    W4 = wt[:fan_in * 4].reshape((fan_in, 4))
-    bias4 = wt[fan_in * 4:fan_in * 4 + 4]
-    for o in range(4):
-        bias4[o] = bias[o] if o < fan_out else 0
+@njit(cache=True, inline="always", error_model="numpy")
+def _sum1x4(x, V, c0, c1, c2, c3, count, init, Y):
+    """One row of four outputs: ``Y[0, j] = init[c_j] + sum_r x[r] V[r, c_j]``, four chains."""
+    a0, a1, a2, a3 = init[c0], init[c1], init[c2], init[c3]
+    for r in range(count):
+        s = x[r]
+        a0 += s * V[r, c0]; a1 += s * V[r, c1]; a2 += s * V[r, c2]; a3 += s * V[r, c3]
+    Y[0, 0], Y[0, 1], Y[0, 2], Y[0, 3] = a0, a1, a2, a3
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _narrow_columns(h_in, W, bias, h_out, count, fan_in, lo, hi, relu, wt):
+    """:func:`_narrow_rows` for many rows: ``h_in`` transposed in ``wt`` (fan_in, count), then one
+    output at a time, ``y[b] = bias[o] + sum_k W[k, o] h_in[b, k]`` summed along k for all rows at
+    once (the same sums in the same order)."""
+    XT = wt[:fan_in * count].reshape((fan_in, count))
+    for b in range(count):
         for k in range(fan_in):
-            W4[k, o] = W[k, o] if o < fan_out else 0
-    y4 = wt[fan_in * 4 + 4:fan_in * 4 + 20].reshape((4, 4))
+            XT[k, b] = h_in[b, k]
+    y = wt[fan_in * count:fan_in * count + count]
+    for o in range(lo, hi):
+        bias_o = bias[o]
+        for b in range(count):
+            y[b] = bias_o
+        for k in range(fan_in):
+            w, x = W[k, o], XT[k]
+            for b in range(count):
+                y[b] += w * x[b]
+        for b in range(count):
+            value = y[b]
+            h_out[b, o] = 0 if relu and value < 0 else value
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _narrow_rows(h_in, W, bias, h_out, count, fan_in, lo, hi, relu, wt):
+    """:func:`_dense_rows` for the outputs ``lo <= o < hi``, at most four (the heads): four rows of
+    four outputs at a time (a single row alone); outputs past ``hi`` and rows past ``count`` repeat
+    the last one, and are not written."""
+    if count >= 16:
+        _narrow_columns(h_in, W, bias, h_out, count, fan_in, lo, hi, relu, wt)
+        return
+    last_o = hi - 1
+    c0, c1, c2, c3 = lo, min(lo + 1, last_o), min(lo + 2, last_o), min(lo + 3, last_o)
+    y4 = wt[:16].reshape((4, 4))
     b = 0
     while b < count:
         rows = min(4, count - b)
-        last = b + rows - 1
-        _sum4x4(h_in, b, min(b + 1, last), min(b + 2, last), last, W4, fan_in, bias4, y4)
+        if rows == 1:
+            _sum1x4(h_in[b], W, c0, c1, c2, c3, fan_in, bias, y4)
+        else:
+            last = b + rows - 1
+            _sum4x4(h_in, b, min(b + 1, last), min(b + 2, last), last, W, c0, c1, c2, c3, fan_in, bias, y4)
         for i in range(rows):
-            for o in range(fan_out):
+            for o in range(hi - lo):
                 value = y4[i, o]
-                h_out[b + i, o] = 0 if relu and value < 0 else value
+                h_out[b + i, lo + o] = 0 if relu and value < 0 else value
         b += 4
 
 
-@njit(cache=True)
-def _dense_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
-    """``h_out[b] = bias + h_in[b] @ W`` for the first ``count`` rows (ReLU with ``relu``). Each
-    output is summed in the order of the inputs: a layer with few inputs adds them row by row over
-    all outputs at once, a wide one sums eight outputs at a time (two rows together), and one of at
-    most four outputs (the heads) four rows at a time (:func:`_narrow_rows`)."""
+@njit(cache=True, inline="always", error_model="numpy")
+def _dense_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt, lo=0, hi=-1):
+    """``h_out[b] = bias + h_in[b] @ W`` for the first ``count`` rows (ReLU with ``relu``), the
+    outputs ``lo <= o < hi`` of a layer of at most four (``hi = -1``: all of them). Each output is
+    summed in the order of the inputs: a wide layer 32 outputs of two rows at a time (an odd last
+    row alone), one of at most four outputs (the heads) four rows at a time (:func:`_narrow_rows`)."""
     if fan_out <= 4:
-        _narrow_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt)
+        _narrow_rows(h_in, W, bias, h_out, count, fan_in, lo, fan_out if hi < 0 else hi, relu, wt)
         return
-    if fan_in <= 4:
-        for b in range(count):
-            x, y = h_in[b], h_out[b]
-            x0, w = x[0], W[0]
-            for o in range(fan_out):
-                y[o] = bias[o] + x0 * w[o]
-            for k in range(1, fan_in):
-                xk, w = x[k], W[k]
-                for o in range(fan_out):
-                    y[o] += xk * w[o]
-        if relu:
-            for b in range(count):
-                y = h_out[b]
-                for j in range(fan_out):
-                    y[j] = _relu(y[j], True)
-        return
-    for b in range(0, count, 2):
-        b2 = min(b + 1, count - 1)
-        _sums2(h_in[b], h_in[b2], W, fan_in, bias, bias, h_out[b], h_out[b2], fan_out)
+    b = 0
+    while b + 1 < count:
+        _sums2(h_in[b], h_in[b + 1], W, fan_in, bias, bias, h_out[b], h_out[b + 1], fan_out)
+        b += 2
+    if b < count:
+        _sums1(h_in[b], W, fan_in, bias, h_out[b], fan_out)
     if relu:
         for b in range(count):
             y = h_out[b]
@@ -250,7 +294,7 @@ def _dense_rows(h_in, W, bias, h_out, count, fan_in, fan_out, relu, wt):
                 y[j] = _relu(y[j], True)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _weight_gradient(h_in, d_out, gW, gb, count, fan_in, fan_out, wt):
     """``gW += h_in[:count]^T d_out[:count]`` and ``gb += sum_b d_out[b]`` (sums in row order). For
     fewer than eight outputs the sums run along the inputs instead (``gW^T`` made in ``wt``)."""
@@ -275,7 +319,7 @@ def _weight_gradient(h_in, d_out, gW, gb, count, fan_in, fan_out, wt):
             gb[o] += d[o]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _input_gradient(d_out, WT, h_in, d_in, count, fan_in, fan_out, zeros):
     """``d_in[b] = (d_out[b] @ W^T) * (h_in[b] > 0)`` (the ReLU's gradient), ``WT`` = W^T (out, in)."""
     for b in range(0, count, 2):
@@ -289,20 +333,23 @@ def _input_gradient(d_out, WT, h_in, d_in, count, fan_in, fan_out, zeros):
 
 
 # ----------------------------------------------------------------------------------------- network
-@njit(cache=True)
-def forward(theta, layout, acts, count, wt):
+@njit(cache=True, error_model="numpy")
+def forward(theta, layout, acts, count, wt, lo=0, hi=-1):
     """The trunk and output layer for the first ``count`` rows of ``acts[0]``: ``acts[l + 1]`` holds
-    layer l's output (ReLU but after the last layer); ``acts[L]`` the pre-activation heads."""
+    layer l's output (ReLU but after the last layer); ``acts[L]`` the pre-activation heads, of
+    which the outputs ``lo <= o < hi`` are computed (``hi = -1``: all; at most four outputs)."""
     L = layout.shape[0]
     for layer in range(L):
         w0, b0, fan_in, fan_out = layout[layer, 0], layout[layer, 1], layout[layer, 2], layout[layer, 3]
         W = theta[w0:w0 + fan_in * fan_out].reshape((fan_in, fan_out))
         bias = theta[b0:b0 + fan_out]
-        _dense_rows(acts[layer], W, bias, acts[layer + 1], count, fan_in, fan_out, layer < L - 1, wt)
+        top = layer == L - 1
+        _dense_rows(acts[layer], W, bias, acts[layer + 1], count, fan_in, fan_out, not top, wt,
+                    lo if top else 0, hi if top else -1)
     return acts[L]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _policy_into(out, count, m, mu_scale, u, u_row0):
     """``u[u_row0 + b, j] = mu_scale tanh(out[b, 1 + j])`` in the network's precision, as float64."""
     for b in range(count):
@@ -310,7 +357,7 @@ def _policy_into(out, count, m, mu_scale, u, u_row0):
             u[u_row0 + b, j] = mu_scale * math.tanh(out[b, 1 + j])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def learner_update(theta, target, adam_m, adam_v, step, layout, m, S, U, R, S_next, terminal, hp, hp64, clip_on,
                    work):
     """Lines 11–14 for one learner on one minibatch: the TD targets with the target network (line 12,
@@ -327,7 +374,7 @@ def learner_update(theta, target, adam_m, adam_v, step, layout, m, S, U, R, S_ne
         for i in range(n):
             acts[0, b, i] = S[b, i]
             acts_next[0, b, i] = S_next[b, i]
-    out_next = forward(target, layout, acts_next, B, wt)
+    out_next = forward(target, layout, acts_next, B, wt, 0, 1)   # V(s') only
     out = forward(theta, layout, acts, B, wt)
     O = layout[L - 1, 3]
     loss = 0.0
@@ -411,7 +458,7 @@ def learner_update(theta, target, adam_m, adam_v, step, layout, m, S, U, R, S_ne
     return loss / B
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def update_work(layout, batch, dtype_probe):
     """Scratch arrays of :func:`learner_update` for minibatches of ``batch`` rows, in the dtype of
     ``dtype_probe`` (an array of the network's dtype)."""
@@ -426,13 +473,13 @@ def update_work(layout, batch, dtype_probe):
     d_a = np.zeros((batch, width), dt)
     d_b = np.zeros((batch, width), dt)
     grad = np.zeros(P, dt)
-    wt = np.zeros(width * width, dt)
+    wt = np.zeros(max(width * width, (width + 1) * batch, 16), dt)
     small = np.zeros(1 + 4 * 8 + 64, dt)
     zeros = np.zeros(width, dt)
     return acts, acts_next, d_a, d_b, grad, wt, small, zeros
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def updates(theta, target, adam_m, adam_v, steps, layout, m, S, U, R, S_next, terminal, hp, hp64, clip_on):
     """:func:`learner_update` for E learners on their minibatches (E, B, ·); returns the losses (E,)."""
     E, B = S.shape[0], S.shape[1]
@@ -447,7 +494,7 @@ def updates(theta, target, adam_m, adam_v, steps, layout, m, S, U, R, S_next, te
     return losses
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def heads(theta, layout, states):
     """The output layer (before the heads' nonlinearities) of E learners for states (E, G, n): (E, G, O)."""
     E, G, n = states.shape
@@ -471,7 +518,7 @@ def heads(theta, layout, states):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def policies(theta, layout, m, mu_scale, states):
     """The greedy policy ``mu(s) = mu_scale tanh(.)`` of E learners for float32 states (E, B, n),
     as float64 inputs (E, B, m): the arithmetic of :func:`behaviours` and :func:`greedy_loops`,
@@ -485,7 +532,7 @@ def policies(theta, layout, m, mu_scale, states):
 
 
 # ---------------------------------------------------------------------------------------- the loops
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _phi(X, row, center, low, high, S):
     """Eq. (5) for ``X[row]``: ``S[row] = X[row] - center`` and whether it is in D (NaN is outside;
     S[row] is zero outside)."""
@@ -499,7 +546,7 @@ def _phi(X, row, center, low, high, S):
     return inside
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _reward(S, S_next, row, U, u_row, inside_next, M1, M2, q):
     """Eq. (6) for the transition ``S[row] -> S_next[row]`` under ``U[u_row]``."""
     if not inside_next:
@@ -523,7 +570,7 @@ def _reward(S, S_next, row, U, u_row, inside_next, M1, M2, q):
 # Inside the parallel loops every array a learner's work touches is its own (copies of the shared
 # weights and constants, written back at the end): numba counts references to arrays with atomic
 # operations, and two threads counting on one shared array would take turns for its cache line.
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_on,
                buffer, size, position, capacity, x0, delta, replay_draws,
                kind, params, rescaled, scale, plant_center, center, low, high, M1, M2, q,
@@ -587,7 +634,7 @@ def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_o
             if inside:                                                   # line 19, u = mu(s) + delta
                 for j in range(n):
                     policy_acts[0, 0, j] = s[0, j]
-                out = forward(th, lay, policy_acts, 1, policy_wt)
+                out = forward(th, lay, policy_acts, 1, policy_wt, 1, 1 + m)
                 _policy_into(out, 1, m, h[2], mu, 0)
                 for j in range(m):
                     u[0, j] = mu[0, j] + noise[k, j]
@@ -623,7 +670,7 @@ def behaviours(theta, target, adam_m, adam_v, steps, layout, m, hp, hp64, clip_o
     return x_final, reward_sum, stored, loss_sum, loss_count
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, scale, plant_center,
                  center, low, high, M1, M2, q):
     """The greedy closed loop of E learners, ``u = mu(phi(x))`` in D and 0 outside (Algorithm 1 line
@@ -667,7 +714,7 @@ def greedy_loops(theta, layout, m, mu_scale, starts, K, kind, params, rescaled, 
                 for j in range(m):
                     u[b, j] = 0.0
             if count:
-                out = forward(th, lay, acts, count, wt)
+                out = forward(th, lay, acts, count, wt, 1, 1 + m)
                 _policy_into(out, count, m, mu_scale, mu, 0)
                 for r in range(count):
                     for j in range(m):
