@@ -11,8 +11,8 @@ import torch
 from chaos_naf import Config
 from chaos_naf.paper.compiled import CompiledLearners
 from chaos_naf.paper.algorithm import (HISTORY_KEYS, BatchedAdam, BehaviourEnd, LearnerStreams, Learners,
-                                       TrainingResult, greedy_metrics, td_targets, torch_threads_for, train,
-                                       value_extremes)
+                                       TrainingResult, behaviour_bar, greedy_metrics, td_targets,
+                                       torch_threads_for, train, value_extremes)
 from chaos_naf.paper.evaluation import grid_over_region
 
 from conftest import TINY
@@ -455,3 +455,11 @@ def test_torch_threads_for_runs_on_one_thread_and_restores_the_count(tiny_config
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_the_progress_bar_says_it_counts_behaviours(capsys):
+    assert list(behaviour_bar(range(3), "training", 2)) == [0, 1, 2]
+    shown = capsys.readouterr().err.replace("\r", "\n")
+    assert "training 2 learner(s), behaviours: " in shown and "3/3" in shown and "behaviour/s" in shown
+    assert list(behaviour_bar(range(1, 3), "re-learning", 4, progress=False)) == [1, 2]
+    assert capsys.readouterr().err == ""

@@ -16,7 +16,7 @@ import chaos_naf.ours.methods as methods_module
 import chaos_naf.paper.config as algorithm_config_module
 from chaos_naf.ours.methods import METHOD_SETTINGS, METHODS, Config, Method
 from chaos_naf.paper.algorithm import TrainingResult
-from chaos_naf.paper.config import AlgorithmConfig
+from chaos_naf.paper.config import AlgorithmConfig, ConfigError
 
 
 def _field_docs(module, class_name) -> dict:
@@ -213,3 +213,65 @@ def test_algorithm_config_reads_a_methods_dict_and_ignores_the_methods_fields():
     assert type(algorithm) is AlgorithmConfig
     for f in dataclasses.fields(AlgorithmConfig):
         assert getattr(algorithm, f.name) == getattr(config, f.name), f.name
+
+
+# ------------------------------------------------------------------------------------------ device
+def _torch_sees(monkeypatch, gpus: int) -> None:
+    """Make torch report ``gpus`` CUDA GPUs (0: none), as a machine with that many would."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: gpus > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: gpus)
+
+
+@pytest.mark.parametrize("device", ["cuda", "cuda:0", "cuda:1"])
+def test_a_cuda_device_this_machine_lacks_is_one_line_naming_it(device, monkeypatch):
+    _torch_sees(monkeypatch, 0)
+    for build in (lambda: Config(device=device), lambda: Config().replace(device=device),
+                  lambda: AlgorithmConfig(device=device), lambda: Config.from_dict({"device": device})):
+        with pytest.raises(ConfigError, match=f"device must be 'cpu' on this machine .*got '{device}'$") \
+                as info:
+            build()
+        assert "\n" not in str(info.value)
+
+
+def test_a_cuda_device_torch_sees_is_accepted_and_resolved(monkeypatch):
+    import torch
+
+    from chaos_naf.paper.validation import resolve_device
+
+    _torch_sees(monkeypatch, 2)
+    for device in ("cuda", "cuda:0", "cuda:1"):
+        assert Config(device=device).device == device
+        assert resolve_device(device) == torch.device(device)
+    with pytest.raises(ConfigError, match=r"one of cuda:0\.\.cuda:1 \(torch sees 2 CUDA GPU\(s\) here\); "
+                                                    r"got 'cuda:2'"):
+        Config(device="cuda:2")
+
+
+@pytest.mark.parametrize("device, message", [
+    ("cpu:3", "'cpu' (or 'cpu:0') for the CPU; got 'cpu:3'"), ("mps", "'cpu' or 'cuda'; got 'mps'"),
+    ("meta", "'cpu' or 'cuda'; got 'meta'"), ("tpu", "'cpu' or 'cuda'; got 'tpu'"),
+    ("", "'cpu' or 'cuda'; got ''"), (3, "'cpu' or 'cuda'; got 3"),
+])
+def test_devices_the_learners_cannot_use_are_refused(device, message, monkeypatch):
+    _torch_sees(monkeypatch, 1)
+    with pytest.raises(ConfigError, match="^device must be ") as info:
+        Config(device=device)
+    assert str(info.value).endswith(message), str(info.value)
+
+
+def test_the_cpu_needs_no_gpu_and_one_function_resolves_the_device(monkeypatch):
+    import torch
+
+    from chaos_naf.paper import algorithm, network, validation
+
+    _torch_sees(monkeypatch, 0)
+    assert Config(device="cpu").device == "cpu" and Config(device="cpu:0").device == "cpu:0"
+    assert validation.resolve_device("cpu") == torch.device("cpu")
+    assert validation.resolve_device(torch.device("cpu")) == torch.device("cpu")
+    # the configuration, the networks and the thread setting resolve the device with one function
+    assert (algorithm_config_module.resolve_device is network.resolve_device is algorithm.resolve_device
+            is validation.resolve_device)
+    with pytest.raises(ValueError, match="device must be 'cpu' on this machine"):
+        network.NAFEnsemble([np.random.default_rng(0)], 2, 1, (4,), device="cuda")

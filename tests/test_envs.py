@@ -1,6 +1,9 @@
 """Every map of the package as a registered gymnasium environment, its episode length in the spec."""
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
 import warnings
 
 import gymnasium
@@ -72,3 +75,31 @@ def test_a_general_env_needs_a_task_and_a_matching_config(tiny_config, tiny_task
         ControlledMapEnv(tiny_config, task)                       # a 2-D start box for a 1-D map
     with pytest.raises(ValueError, match="learner's config"):
         registry.make_env("henon", task=task)                     # units of D: the config must come along
+
+
+def test_an_id_with_the_package_prefix_needs_no_import_of_the_package_first():
+    """Gymnasium 1.x reads no plugin entry points: ``"chaos_naf:<id>"`` makes gymnasium import the
+    package (which registers every map) before it looks the id up; a second registration, as a later
+    ``import chaos_naf`` does, neither warns nor changes the registry."""
+    code = textwrap.dedent("""
+        import sys, warnings
+        import gymnasium
+        assert "chaos_naf" not in sys.modules
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")      # the env checker's advice on the action range
+            env = gymnasium.make("chaos_naf:chaos_naf/Henon-v0")
+            env.reset(seed=0)
+        before = {key: str(spec) for key, spec in gymnasium.registry.items()}
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            import chaos_naf
+            from chaos_naf.ours.systems_registry import register_envs
+            register_envs()
+            chaos_naf._register_env()
+        assert {key: str(spec) for key, spec in gymnasium.registry.items()} == before
+        gymnasium.make("chaos_naf/Henon-v0", disable_env_checker=True)
+        print(type(env.unwrapped).__name__, env.spec.max_episode_steps)
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["ControlledMapEnv", str(registry.episode_steps("henon"))]

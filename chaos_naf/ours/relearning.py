@@ -23,9 +23,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from ..paper.algorithm import LearnerStreams, TrainingResult, make_learners, torch_threads_for
+from ..paper.algorithm import LearnerStreams, TrainingResult, behaviour_bar, make_learners, torch_threads_for
 from ..paper.compiled import ensemble_for
 from ..paper.controller import Controller
 from ..paper.region import BoxRegion
@@ -130,8 +129,7 @@ def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
                time.perf_counter() - started, task.region)
         learners = make_learners(config, task, [LearnerStreams(seed) for seed in seeds])
         learners.warm_start(initial)
-        for m in tqdm(range(1, plan.behaviours + 1), desc=f"re-learning {len(seeds)} learner(s)",
-                      disable=not progress):
+        for m in behaviour_bar(range(1, plan.behaviours + 1), "re-learning", len(seeds), progress):
             started = time.perf_counter()
             learners.behaviour()
             stage = _finished_stage(config, seeds, task, learners.network.params, progress, checked=True)

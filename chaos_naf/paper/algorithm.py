@@ -25,11 +25,11 @@ from .evaluation import (GreedyPolicy, closed_loop, greedy_inputs, closed_loop_m
 from .network import NAFEnsemble
 from .noise import ou_paths
 from .task import Task, make_task
-from .validation import check_integer
+from .validation import check_integer, resolve_device
 
 __all__ = ["LearnerStreams", "BatchedAdam", "flatten", "flat_views", "flat_width", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
            "make_learners", "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes",
-           "torch_threads_for"]
+           "torch_threads_for", "behaviour_bar"]
 
 #: Per-behaviour records, each an array of shape (M, E).
 HISTORY_KEYS = ("learning_curve", "training_reward", "training_transitions", "capture_fraction",
@@ -390,12 +390,21 @@ class Evaluations:
         pass
 
 
+def behaviour_bar(behaviours, doing: str, n_learners: int, progress: bool = True) -> tqdm:
+    """The progress bar over ``behaviours`` (an iterable of behaviour numbers) of ``n_learners``
+    learners stepped together: it counts behaviours, and its label says so
+    (``training 2 learner(s), behaviours: 3/8``, rate in behaviours per second). ``doing`` is what
+    the learners do ("training", "re-learning"); ``progress=False`` shows nothing."""
+    return tqdm(behaviours, desc=f"{doing} {n_learners} learner(s), behaviours", unit="behaviour",
+                disable=not progress)
+
+
 @contextmanager
 def torch_threads_for(config: AlgorithmConfig):
     """Run torch on one CPU thread inside the block (the tensors are tiny: extra threads only
     contend, 10-40x slower on a loaded machine), and restore the previous count after it."""
     threads = torch.get_num_threads()
-    if torch.device(config.device).type == "cpu":
+    if resolve_device(config.device).type == "cpu":
         torch.set_num_threads(1)
     try:
         yield
@@ -449,7 +458,7 @@ def _train_ensemble(config: AlgorithmConfig, streams: Sequence[LearnerStreams], 
     if initial_params is not None:
         learners.warm_start(initial_params)
     history = {key: np.full((config.behaviours, len(seeds)), np.nan) for key in HISTORY_KEYS}
-    bar = tqdm(range(config.behaviours), desc=f"training {len(seeds)} learner(s)", disable=not progress)
+    bar = behaviour_bar(range(config.behaviours), "training", len(seeds), progress)
 
     def evaluated(episode: int, metrics: dict) -> None:
         history["learning_curve"][episode] = metrics["mean_reward"]

@@ -44,7 +44,7 @@ def resolve_engine(config: AlgorithmConfig, system: ControlledMap) -> tuple[str,
     is not the one asked for, the one line that says why."""
     if config.engine == "reference":
         return "reference", None
-    if str(config.device) != "cpu":
+    if str(config.device) not in ("cpu", "cpu:0"):
         return "reference", f"the compiled engine runs on the CPU; device {config.device!r} trains on the reference engine"
     form = system.compiled_form()
     if form is None or form.kind not in _KINDS:

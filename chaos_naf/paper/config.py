@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .validation import check_integer, check_number
+from .validation import check_integer, check_number, resolve_device
 
 __all__ = ["AlgorithmConfig", "ConfigError", "ENGINES", "checked_init", "physical_memory_bytes"]
 
@@ -165,7 +165,8 @@ class AlgorithmConfig:
     """Not in the paper: grid points per axis over D' for the largest V and P."""
 
     device: str = "cpu"
-    """torch device of the learners' networks: "cpu", or "cuda" when torch sees a GPU."""
+    """torch device of the learners' networks: "cpu", or "cuda" (``cuda:i``) when torch sees that
+    GPU on this machine (checked by :func:`~chaos_naf.paper.validation.resolve_device`)."""
     engine: str = "compiled"
     """Not in the paper: what computes Algorithm 1. "compiled" (:mod:`chaos_naf.paper.compiled`: a
     whole behaviour and the greedy evaluation in numba, the learners on every core) for the maps
@@ -242,15 +243,10 @@ class AlgorithmConfig:
             check(check_number, "td_target_clip", self.td_target_clip)
         if not isinstance(self.engine, str) or self.engine not in ENGINES:
             problems.append(f"engine must be one of {', '.join(ENGINES)}; got {self.engine!r}")
-        if not isinstance(self.device, str) or not self.device.strip():
+        if not isinstance(self.device, str):      # a name, so that the configuration stays JSON
             problems.append(f"device must be a torch device name such as 'cpu' or 'cuda'; got {self.device!r}")
-        elif self.device != "cpu":
-            import torch
-
-            try:
-                torch.device(self.device)
-            except (RuntimeError, TypeError, ValueError):
-                problems.append(f"device must be a torch device name such as 'cpu' or 'cuda'; got {self.device!r}")
+        elif self.device != "cpu":                # "cpu" needs no torch to be checked
+            check(resolve_device, self.device)
         return problems
 
     def memory_estimate(self, n_learners: int, state_dim: int = 2, input_dim: int = 1) -> dict:

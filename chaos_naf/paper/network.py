@@ -12,6 +12,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
+from .validation import resolve_device
+
 __all__ = ["NAFOutput", "NAFEnsemble", "tril_size", "numpy_policy"]
 
 
@@ -86,7 +88,7 @@ class NAFEnsemble:
         self.state_dim, self.input_dim = int(state_dim), int(input_dim)
         self.hidden = tuple(int(h) for h in hidden)
         self.mu_scale = float(mu_scale)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         widths = [self.state_dim, *self.hidden, 1 + self.input_dim + tril_size(self.input_dim)]
         self.params: list[torch.Tensor] = []
         for fan_in, fan_out in zip(widths[:-1], widths[1:]):

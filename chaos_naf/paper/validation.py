@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    import torch
+
 __all__ = ["check_integer", "check_number", "check_positive", "check_vector", "check_states", "as_batch",
-           "check_finite", "check_real_vector", "check_seeds"]
+           "check_finite", "check_real_vector", "check_seeds", "resolve_device"]
 
 
 def check_integer(name: str, value, minimum: int | None = 1) -> int:
@@ -54,6 +58,41 @@ def _interval(low, high, low_open, high_open) -> str:
     if low is None:
         return f" {'<' if high_open else '<='} {high:g}"
     return f" in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+
+def resolve_device(device: "str | torch.device", name: str = "device") -> "torch.device":
+    """``device`` (a name such as ``"cpu"``, ``"cuda"`` or ``"cuda:1"``, or a ``torch.device``) as
+    the ``torch.device`` the learners' networks are put on, when this machine has it: the CPU
+    (``cpu`` or ``cpu:0``) or a CUDA GPU that torch sees. Anything else is a ``ValueError`` of one
+    line naming the value and what this machine allows. torch is imported on the first call, so
+    the import of this module stays light."""
+    import torch
+
+    shown = repr(str(device)) if isinstance(device, torch.device) else repr(device)
+    if isinstance(device, torch.device):
+        parsed = device
+    else:
+        parsed = None
+        if isinstance(device, str) and device.strip():
+            try:
+                parsed = torch.device(device)
+            except (RuntimeError, TypeError, ValueError):
+                pass
+        if parsed is None:
+            raise ValueError(f"{name} must be a torch device name such as 'cpu' or 'cuda'; got {shown}")
+    if parsed.type == "cpu":
+        if parsed.index not in (None, 0):
+            raise ValueError(f"{name} must be 'cpu' (or 'cpu:0') for the CPU; got {shown}")
+        return parsed
+    if parsed.type != "cuda":
+        raise ValueError(f"{name} must be 'cpu' or 'cuda'; got {shown}")
+    if not torch.cuda.is_available():
+        raise ValueError(f"{name} must be 'cpu' on this machine (torch sees no CUDA GPU here); got {shown}")
+    count = torch.cuda.device_count()
+    if parsed.index is not None and parsed.index >= count:
+        raise ValueError(f"{name} must be 'cpu', 'cuda' or one of cuda:0..cuda:{count - 1} "
+                         f"(torch sees {count} CUDA GPU(s) here); got {shown}")
+    return parsed
 
 
 def check_positive(name: str, value, allow_inf: bool = False) -> float:
