@@ -14,13 +14,80 @@ The names below are imported on first use, so ``import chaos_naf`` stays light (
 name that needs it is touched). Importing the package registers a gymnasium environment for every
 map (:mod:`chaos_naf.ours.systems_registry`): ``"chaos_naf/GumowskiMira-v0"``
 (:class:`chaos_naf.paper.env.GumowskiMiraEnv`), ``"chaos_naf/Henon-v0"``, ``"chaos_naf/Logistic-v0"``
-and ``"chaos_naf/RosslerReturnMap-v0"``, each with ``max_episode_steps`` = K of its runs.
+and ``"chaos_naf/RosslerReturnMap-v0"``, each with ``max_episode_steps`` = K of its runs. In the
+``chaos-naf`` command the import first guards the command's start (:func:`_guard_the_command_start`).
 """
 from __future__ import annotations
 
 import importlib
 
 __version__ = "0.1.0"
+
+
+def _is_the_command() -> bool:
+    """True when this process is the ``chaos-naf`` command: its console script, or
+    ``python -m chaos_naf`` (or ``-m chaos_naf.runs.cli``), read from ``sys.orig_argv``, so that a
+    child process is never taken for it."""
+    import os
+    import sys
+
+    words = list(getattr(sys, "orig_argv", ()))[1:]
+    while words and words[0].startswith("-") and words[0] != "-":
+        option = words.pop(0)
+        if option.startswith("-m"):
+            module = option[2:] or (words[0] if words else "")
+            return module in ("chaos_naf", "chaos_naf.runs.cli")
+        if option.startswith("-c"):
+            return False
+        if option in ("-X", "-W") and words:
+            words.pop(0)
+    return bool(words) and os.path.basename(words[0]) == "chaos-naf"
+
+
+def _guard_the_command_start() -> None:
+    """In the ``chaos-naf`` command only, the first thing the package does: a closed standard file
+    descriptor (0, 1 or 2) is opened on the null device, so that no file the command opens takes
+    its number; and Ctrl-C, SIGTERM or SIGHUP ends the process at once with one line
+    (``chaos-naf: interrupted``, ``chaos-naf: terminated by signal N``) and status 128 + N, until
+    ``chaos_naf.runs.cli.main`` handles them itself (nothing is written before). A signal that is
+    ignored (``nohup``) or has a handler of its own stays as it is."""
+    if not _is_the_command():
+        return
+    import os
+    import signal
+
+    for descriptor in (0, 1, 2):
+        try:
+            os.fstat(descriptor)
+        except OSError:
+            try:
+                null = os.open(os.devnull, os.O_RDWR)   # the lowest free number: this one, as the lower are open
+                if null != descriptor:
+                    os.dup2(null, descriptor)
+                    os.close(null)
+            except OSError:
+                pass
+
+    def stop(signum, frame):
+        line = "interrupted" if signum == signal.SIGINT else f"terminated by signal {signum}"
+        try:
+            os.write(2, f"chaos-naf: {line}\n".encode())
+        except OSError:
+            pass
+        os._exit(128 + signum)
+
+    stop.chaos_naf_start_up = True
+    for name, default in (("SIGINT", signal.default_int_handler), ("SIGTERM", signal.SIG_DFL),
+                          ("SIGHUP", signal.SIG_DFL)):
+        signum = getattr(signal, name, None)
+        try:
+            if signum is not None and signal.getsignal(signum) is default:
+                signal.signal(signum, stop)
+        except (ValueError, OSError):   # not the main thread
+            pass
+
+
+_guard_the_command_start()
 
 #: Public name → the module that defines it.
 _EXPORTS = {

@@ -147,8 +147,12 @@ def test_existing_output_is_refused_then_overwritten(run_dir, tmp_path, capsys):
     (out / "keep.txt").write_text("mine")
     assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 2
     assert "--overwrite" in _error_line(capsys)
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(out), "--overwrite"]) == 2   # not a run's file
+    assert "'keep.txt'" in _error_line(capsys)
     assert os.listdir(out) == ["keep.txt"]
-    assert cli.main(["train", *TINY_TRAIN, "-M", "1", "--out", str(out), "--overwrite"]) == 0
+    (out / "keep.txt").unlink()                                                     # an empty folder is taken
+    assert cli.main(["train", *TINY_TRAIN, "-M", "1", "--out", str(out)]) == 0
+    assert cli.main(["train", *TINY_TRAIN, "-M", "1", "--out", str(out), "--overwrite"]) == 0   # a run is replaced
     assert sorted(os.listdir(out)) == ["controllers", "history.npz", "progress.csv", "summary.json"]
     assert os.listdir(tmp_path) == ["run"]
 
@@ -160,8 +164,10 @@ def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(Controller, "save", broken)
     with pytest.raises(OSError, match="disk full"):
         cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--out", str(tmp_path / "run")])
-    # no run folder and no temporary folder; the progress log of the failed run stays beside it
-    assert os.listdir(tmp_path) == ["run.progress.csv"]
+    # no run folder, no temporary folder and no lock; the progress log of the failed run is kept beside it
+    (kept,) = os.listdir(tmp_path)
+    assert kept.startswith("run.progress-") and kept.endswith(".csv")
+    assert len((tmp_path / kept).read_text().splitlines()) == 1 + 1     # the header and the one behaviour
 
 
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the trainer's progress text on all-NaN rewards

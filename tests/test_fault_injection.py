@@ -3,11 +3,16 @@ the command line and the public API, and what must hold afterwards (nothing stal
 one-line errors before any long work).
 
 Kinds: damaged files (cache entries, controller files, summaries), signals at each stage
-(training, writing, publishing; SIGTERM as a batch scheduler sends it), hostile paths (--out,
-controller paths of evaluate) and hostile numbers (Config fields, learner counts, shapes).
+(importing, estimating, training, writing, publishing; Ctrl-C, and SIGTERM as a batch scheduler
+sends it), hostile paths (--out, controller paths of evaluate), links and files beside and inside
+DIR (what --overwrite may replace), runs that meet (the lock), outputs that are closed or full, and
+hostile numbers (Config fields, learner counts, shapes).
 """
 from __future__ import annotations
 
+import contextlib
+import errno
+import io
 import json
 import os
 import shutil
@@ -35,7 +40,8 @@ from chaos_naf.paper.region import BoxRegion
 from chaos_naf.paper.systems import ControlledMap, GumowskiMira
 from chaos_naf.runs import cli
 from chaos_naf.runs.cache import CacheWarning, cache_key, cached_train
-from chaos_naf.runs.run_folder import RunFolderError, check_out_dir, path_inside, write_run
+from chaos_naf.runs.run_folder import (RunFolderError, check_out_dir, foreign_content, path_inside,
+                                      recorded_files, write_run)
 
 from conftest import TINY
 
@@ -79,8 +85,31 @@ def _copy_run(run_dir, tmp_path) -> Path:
 
 
 def _debris(folder: Path) -> list[str]:
-    """Temporary siblings and files left in ``folder``."""
-    return sorted(p.name for p in folder.iterdir() if ".tmp" in p.name or ".old-" in p.name or ".probe-" in p.name)
+    """Temporary siblings, files and locks left in ``folder``."""
+    return sorted(p.name for p in folder.iterdir()
+                  if ".tmp" in p.name or ".old-" in p.name or ".probe-" in p.name or p.name.endswith(".lock"))
+
+
+def _kept_logs(folder: Path) -> list[Path]:
+    """The progress logs that runs which ended before they were written kept beside their DIR."""
+    return sorted(p for p in folder.iterdir() if ".progress-" in p.name and p.name.endswith(".csv"))
+
+
+def _snapshot(folder: Path) -> dict:
+    """Everything under ``folder``: path -> the bytes of a file, the target of a link, or 'folder'."""
+    found = {}
+    for path in sorted(folder.rglob("*")):
+        relative = str(path.relative_to(folder))
+        found[relative] = (f"link to {os.readlink(path)}" if path.is_symlink() else "folder" if path.is_dir()
+                           else path.read_bytes())
+    return found
+
+
+def _python_command(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "chaos_naf", *argv]
+
+
+REPOSITORY = Path(__file__).resolve().parent.parent
 
 
 # ==================================================================================== the cache
@@ -403,7 +432,9 @@ def test_a_failed_publication_loses_neither_run(tiny_config, tmp_path, monkeypat
     assert _debris(tmp_path) == []
 
 
-def test_a_folder_that_appears_while_training_is_not_replaced(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
+def test_a_folder_that_appears_while_training_is_not_replaced(overwrite, tmp_path, monkeypatch, capsys):
+    """Checked again when the run is moved in: with --overwrite too, a file no run wrote stays."""
     out = tmp_path / "run"
     real_train = methods_module.train
 
@@ -413,7 +444,7 @@ def test_a_folder_that_appears_while_training_is_not_replaced(tmp_path, monkeypa
         return real_train(*args, **kwargs)
 
     monkeypatch.setattr(methods_module, "train", someone_else_writes)
-    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 2
+    assert cli.main(["train", *TINY_TRAIN, *overwrite, "--out", str(out)]) == 2
     assert "kept in" in _error_line(capsys)
     assert os.listdir(out) == ["theirs.txt"]
     kept = [p for p in tmp_path.iterdir() if ".unpublished-" in p.name]
@@ -438,6 +469,157 @@ def test_a_failing_first_rename_changes_nothing(tiny_config, tmp_path, monkeypat
     assert (out / "summary.json").exists() and _debris(tmp_path) == []
 
 
+# ========================================================================= what a run owns, one at a time
+def test_nothing_beside_dir_is_written_through_a_link_or_replaced(tmp_path, monkeypatch, capsys):
+    """The progress log lives in the run's temporary folder: a link or a user's file named like
+    the old log beside DIR, and the file the link points to, stay as they were."""
+    monkeypatch.chdir(tmp_path)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    os.symlink(victim, tmp_path / "run.progress.csv")
+    (tmp_path / ".run.progress.csv").write_text("mine")
+    before = _snapshot(tmp_path)
+    assert cli.main(["train", *TINY_TRAIN, "--out", "run"]) == 0
+    printed = capsys.readouterr().out.splitlines()[0].rsplit("progress: ", 1)[1]
+    assert Path(printed).parent.name.startswith(".run.tmp-") and Path(printed).name == "progress.csv"
+    assert {k: v for k, v in _snapshot(tmp_path).items() if not k.startswith("run/") and k != "run"} == before
+    assert (tmp_path / "run" / "progress.csv").read_text().startswith("stage,behaviour,")
+
+
+def test_the_summary_lists_every_file_of_the_run(run_dir):
+    files = {str(p.relative_to(run_dir)) for p in run_dir.rglob("*") if not p.is_dir()}
+    assert json.loads((run_dir / "summary.json").read_text())["files"] == sorted(files)
+    assert recorded_files(run_dir) == files and foreign_content(run_dir) is None
+
+
+def _add_notes(run):
+    (run / "notes.txt").write_text("mine")
+
+
+def _add_photos(run):
+    (run / "controllers" / "photos").mkdir()
+    (run / "controllers" / "photos" / "cat.jpg").write_bytes(b"\xff\xd8")
+
+
+def _add_empty_folder(run):
+    (run / "controllers" / "photos").mkdir()
+
+
+def _add_hidden_file(run):
+    (run / "controllers" / ".notes").write_text("mine")
+
+
+def _link_a_controller(run):
+    target = run.parent / "elsewhere.pt"
+    (run / "controllers" / "learner_000.pt").rename(target)
+    os.symlink(target, run / "controllers" / "learner_000.pt")
+
+
+def _unlist_files(run):
+    _write_summary(run, lambda s: s.pop("files"))
+
+
+def _list_outside(run):
+    _write_summary(run, lambda s: s["files"].append("../outside.txt"))
+
+
+FOREIGN = {
+    "an extra file": (_add_notes, "", "'notes.txt'"),
+    "a folder in controllers": (_add_photos, "", "'controllers/photos'"),
+    "an empty folder in controllers": (_add_empty_folder, "", "'controllers/photos'"),
+    "a hidden file": (_add_hidden_file, "", "'controllers/.notes'"),
+    "a link in place of a controller": (_link_a_controller, "", "'controllers/learner_000.pt'"),
+    "the controllers of a run": (None, "controllers", "not a run folder"),
+    "a summary that lists no files": (_unlist_files, "", "not a run folder"),
+    "a summary that lists a path outside": (_list_outside, "", "not a run folder"),
+}
+
+
+@pytest.mark.parametrize("case", list(FOREIGN))
+def test_overwrite_replaces_only_what_a_run_wrote(case, run_dir, tmp_path, capsys, no_training):
+    change, below, mentions = FOREIGN[case]
+    copy = _copy_run(run_dir, tmp_path)
+    if change is not None:
+        change(copy)
+    before = _snapshot(tmp_path)
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(copy / below), "--overwrite"]) == 2
+    line = _error_line(capsys)
+    assert mentions in line and "--overwrite replaces only" in line, line
+    assert _snapshot(tmp_path) == before
+
+
+def _lock_of(host, pid) -> str:
+    return json.dumps({"format": "chaos_naf.run_lock", "host": host, "pid": pid})
+
+
+LOCKS = {
+    "a live process of this host": (lambda tmp: _lock_of(host_name(), os.getppid()), f"process {os.getppid()}"),
+    "a process of another host": (lambda tmp: _lock_of("elsewhere", DEAD_PID), "'elsewhere'"),
+    "a user's file": (lambda tmp: "my notes\n", "not a lock"),
+    "a symbolic link": (lambda tmp: tmp / "victim.txt", "symbolic link"),
+    "a folder": (lambda tmp: None, "a folder"),
+}
+
+
+@pytest.mark.parametrize("case", list(LOCKS))
+def test_a_second_run_into_the_same_dir_stops_at_once_naming_the_holder(case, tmp_path, capsys, no_training):
+    """A lock beside DIR that is held, or is not a lock, stops a run before any work, changing nothing."""
+    make, mentions = LOCKS[case]
+    lock = tmp_path / ".run.lock"
+    (tmp_path / "victim.txt").write_text("precious")
+    content = make(tmp_path)
+    if content is None:
+        lock.mkdir()
+    elif isinstance(content, Path):
+        os.symlink(content, lock)
+    else:
+        lock.write_text(content)
+    before = _snapshot(tmp_path)
+    started = time.perf_counter()
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 2
+    assert mentions in _error_line(capsys)
+    assert time.perf_counter() - started < 10
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over_and_removed_at_the_end(tmp_path):
+    (tmp_path / ".run.lock").write_text(_lock_of(host_name(), DEAD_PID))
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 0
+    assert os.listdir(tmp_path) == ["run"]
+
+
+def test_a_live_run_holds_its_lock_and_ctrl_c_keeps_only_its_progress_log(tmp_path, capsys):
+    """A real run: its lock names it, a second run stops naming it, and Ctrl-C in the middle of the
+    training ends it with 130 and one line naming the progress log, which alone is left."""
+    out = tmp_path / "run"
+    command = _python_command("train", "-E", "2", "-M", "5000", "--quiet", *SMALL_REGION,
+                              "--steps-per-behaviour", "3000", "--out", str(out))
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPOSITORY)
+    try:
+        first = process.stdout.readline()
+        assert first.startswith("training"), process.stderr.read()
+        holder = json.loads((tmp_path / ".run.lock").read_text())
+        assert (holder["host"], holder["pid"]) == (host_name(), process.pid)
+        assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 2
+        assert f"process {process.pid}" in _error_line(capsys)
+        live = REPOSITORY / first.rsplit("progress: ", 1)[1].strip()      # printed relative to its folder
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(live.read_text().splitlines()) < 3:
+            time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, err
+    (kept,) = _kept_logs(tmp_path)
+    assert err.splitlines() == [f"chaos-naf: interrupted; the progress log so far is kept in {str(kept)!r}"]
+    assert os.listdir(tmp_path) == [kept.name]
+    assert len(kept.read_text().splitlines()) >= 3
+
+
+
 # ======================================================================================= signals
 def _send_sigterm(*args, **kwargs):
     os.kill(os.getpid(), signal.SIGTERM)
@@ -445,21 +627,44 @@ def _send_sigterm(*args, **kwargs):
     raise AssertionError("SIGTERM was not raised where the process was")
 
 
-@pytest.mark.parametrize("stage", ["training", "writing a controller", "writing the summary"])
-def test_sigterm_at_each_stage_exits_143_and_leaves_nothing(stage, tmp_path, monkeypatch, capsys):
+def _send_sigint(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.01)
+    raise AssertionError("SIGINT was not raised where the process was")
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("stage", ["estimating the region", "training", "writing a controller",
+                                   "writing the summary"])
+def test_a_signal_at_each_stage_exits_128_plus_it_and_keeps_only_the_progress_log(stage, signum, tmp_path,
+                                                                                  monkeypatch, capsys):
+    import chaos_naf.ours.systems_registry as registry
     import chaos_naf.runs.run_folder as module
 
-    if stage == "training":
-        monkeypatch.setattr(methods_module, "train", _send_sigterm)
+    send = _send_sigterm if signum == signal.SIGTERM else _send_sigint
+    if stage == "estimating the region":
+        monkeypatch.setattr(registry, "build_task", send)
+    elif stage == "training":
+        monkeypatch.setattr(methods_module, "train", send)
     elif stage == "writing a controller":
-        monkeypatch.setattr(Controller, "save", _send_sigterm)
+        monkeypatch.setattr(Controller, "save", send)
     else:
-        monkeypatch.setattr(module, "write_text_atomically", _send_sigterm)
+        monkeypatch.setattr(module, "write_text_atomically", send)
     out = tmp_path / "run"
-    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 128 + signal.SIGTERM
-    assert "terminated" in capsys.readouterr().err
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 128 + signum
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("chaos-naf: " + ("terminated" if signum == signal.SIGTERM
+                                                                    else "interrupted")), lines
     assert not out.exists() and _debris(tmp_path) == []
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL     # main() restores the handler
+    kept = _kept_logs(tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == [p.name for p in kept]     # nothing else is left
+    if stage == "estimating the region":
+        assert kept == []                                    # no log yet
+    else:
+        assert len(kept) == 1 and str(kept[0]) in lines[0]   # the one line names it
+        assert kept[0].read_text().startswith("stage,behaviour,")
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL     # main() restores the handlers
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_sigterm_while_publishing_is_held_until_the_run_is_in_place(tmp_path, monkeypatch, capsys):
@@ -496,6 +701,118 @@ def test_a_real_sigterm_from_outside_leaves_no_temporary_folder(tmp_path):
     assert err.strip().splitlines()[-1].startswith("chaos-naf: terminated"), err
     assert "Traceback" not in err
     assert not out.exists() and _debris(tmp_path) == []
+
+
+def _console_script() -> Path:
+    return Path(sys.executable).parent / "chaos-naf"
+
+
+@pytest.mark.parametrize("entry", ["python -m chaos_naf", "console script"])
+def test_ctrl_c_while_the_command_imports_is_one_line_and_130(entry, tmp_path):
+    """SIGINT while torch is being imported (its library mapped, the import not done): the
+    package's start-up handler ends the process with one line, and nothing is written."""
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("needs /proc to see the import")
+    start = _python_command() if entry == "python -m chaos_naf" else [str(_console_script())]
+    if not Path(start[0]).exists():
+        pytest.skip(f"no {start[0]}")
+    process = subprocess.Popen([*start, "train", *TINY_TRAIN, "--out", str(tmp_path / "run")], text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and process.poll() is None:
+        with contextlib.suppress(OSError):
+            if "libtorch" in Path(f"/proc/{process.pid}/maps").read_text():
+                break
+        time.sleep(0.002)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert err.splitlines() == ["chaos-naf: interrupted"] and out == ""
+    assert os.listdir(tmp_path) == []
+
+
+class _Broken(io.StringIO):
+    """A stream every write or flush of which fails as ``error`` says."""
+
+    def __init__(self, error):
+        super().__init__()
+        self.error = error
+
+    def write(self, text):
+        raise self.error
+
+    def flush(self):
+        raise self.error
+
+
+@pytest.mark.parametrize("error, words", [(OSError(errno.ENOSPC, "No space left on device"), "No space left on device"),
+                                          (BrokenPipeError(errno.EPIPE, "Broken pipe"), "Broken pipe")])
+def test_train_with_a_stdout_that_fails_writes_its_run_and_exits_1_in_one_line(error, words, tmp_path,
+                                                                               monkeypatch, capsys):
+    monkeypatch.setattr(sys, "stdout", _Broken(error))
+    out = tmp_path / "run"
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(out)]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"chaos-naf: error: could not write to stdout ({words}); the output is incomplete"], lines
+    assert (out / "summary.json").is_file() and os.listdir(tmp_path) == ["run"]   # the run is written
+
+
+def test_a_closed_stdout_or_stderr_stops_the_command_at_once_with_exit_1(tmp_path, monkeypatch, capsys, no_training):
+    monkeypatch.setattr(sys, "stdout", None)          # what Python makes of a closed file descriptor 1
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 1
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "chaos-naf: error: stdout is closed; run the command with an open stdout (e.g. >/dev/null)"]
+    monkeypatch.undo()
+    monkeypatch.setattr(sys, "stderr", None)
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 1
+    assert capsys.readouterr().out == ""
+    assert os.listdir(tmp_path) == []
+
+
+SHELL_CASES = {
+    ">/dev/full": ["chaos-naf: error: could not write to stdout (No space left on device); the output is incomplete"],
+    ">&-": ["chaos-naf: error: stdout is closed; run the command with an open stdout (e.g. >/dev/null)"],
+    "2>&-": [],                                           # stderr itself unusable: silence
+    "closed pipe": ["chaos-naf: error: could not write to stdout (Broken pipe); the output is incomplete"],
+}
+
+
+@pytest.mark.parametrize("redirect", list(SHELL_CASES))
+def test_an_output_that_is_closed_or_full_is_one_line_or_silence_and_exit_1(redirect, tmp_path):
+    command = _python_command("estimate", "--json", *SMALL_REGION)
+    if redirect == "closed pipe":     # the reader has gone before the command writes (as after `| head -c 10`)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                   cwd=tmp_path)
+        process.stdout.close()
+        err = process.stderr.read()
+        status = process.wait(timeout=120)
+    else:
+        done = subprocess.run(["bash", "-c", f'"$@" {redirect}', "bash", *command], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=120)
+        err, status = done.stderr, done.returncode
+    assert status == 1, err
+    assert err.splitlines() == SHELL_CASES[redirect], err
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_the_progress_bar_only_where_stderr_is_a_terminal(terminal, tmp_path, monkeypatch, capsys):
+    asked = []
+
+    def train(*args, progress, **kwargs):
+        asked.append(progress)
+        raise KeyboardInterrupt()
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(methods_module, "train", train)
+    if terminal:
+        monkeypatch.setattr(sys, "stderr", Terminal())
+    argv = [a for a in TINY_TRAIN if a != "--quiet"]
+    assert cli.main(["train", *argv, "--out", str(tmp_path / "run")]) == 130
+    assert asked == [terminal]
 
 
 # ===================================================================================== evaluate

@@ -94,12 +94,14 @@ def test_bias_removal_restarts_and_retraining_rounds(tmp_path, tiny_task):
 
 def test_a_cli_run_can_be_watched_while_it_runs(tmp_path):
     out = tmp_path / "run"
-    progress = tmp_path / "run.progress.csv"
     argv = [sys.executable, "-m", "chaos_naf", "train", "-E", "1", "-M", "5", "--steps-per-behaviour", "1000",
             "--update-interval", "10", "--eval-starts", "1", "--final-eval-starts", "1", "--quiet",
             "--observe-initial", "500", "--observe-steps", "2000", "--out", str(out)]
-    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
+    first = process.stdout.readline()                                 # the path is printed at the start
+    progress = tmp_path / first.rsplit("progress: ", 1)[-1].strip()
+    assert progress.parent.name.startswith(".run.tmp-") and progress.name == "progress.csv", first
     seen = set()
     deadline = time.monotonic() + 300
     while process.poll() is None and time.monotonic() < deadline:
@@ -108,6 +110,5 @@ def test_a_cli_run_can_be_watched_while_it_runs(tmp_path):
         time.sleep(0.02)
     stdout, stderr = process.communicate(timeout=60)
     assert process.returncode == 0, stderr
-    assert str(progress.name) in stdout                               # the path is printed at the start
-    assert not progress.exists() and _lines(out / "progress.csv") == 1 + 5   # moved into DIR at the end
+    assert not progress.exists() and _lines(out / "progress.csv") == 1 + 5   # published with the run
     assert len({n for n in seen if 1 < n < 6}) >= 1, seen             # rows seen before the run ended

@@ -25,8 +25,8 @@ import numpy as np
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.config import ENGINES
 from ..paper.files import dumps_json
-from .run_folder import (RunFolderError, aggregate, check_evaluation_fits, check_out_dir, load_controllers,
-                         read_summary, write_run)
+from .run_folder import (RunFolderError, RunWriter, aggregate, check_evaluation_fits, check_out_dir,
+                         load_controllers, read_summary)
 
 __all__ = ["main", "build_parser"]
 
@@ -148,8 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train E learners with Algorithm 1 and write their controllers",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train E independent learners (seeds S..S+E-1) with Algorithm 1 and write DIR/history.npz, "
-                    "DIR/controllers/learner_XXX.pt and DIR/summary.json; while it runs, DIR.progress.csv "
-                    "beside DIR gains one row per learner per behaviour (moved to DIR/progress.csv at the end).",
+                    "DIR/controllers/learner_XXX.pt, DIR/progress.csv and DIR/summary.json. The run is made in "
+                    "the temporary folder .DIR.tmp-HOST-PID-RANDOM beside DIR, renamed to DIR when it is done; "
+                    "its progress.csv there gains one row per learner per behaviour while it trains (the path "
+                    "is printed at the start). One run per DIR at a time (the lock .DIR.lock names it).",
         epilog=f"methods (--method):\n{method_lines}\n\nsettings a method implies unless given:\n{implied}"
                f"\n\nsystems (--system), with the book's settings for each, used unless a flag is given:"
                f"\n{system_lines}\n\n--units D: the learner sees the plant in units of D, z = (x - x_hat_f) / h "
@@ -164,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="first seed S (default 0, or the recorded run's with --config)")
     train.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder (must not exist, "
                                                                                "or be empty)")
-    train.add_argument("--overwrite", action="store_true", help="replace an existing non-empty DIR")
+    train.add_argument("--overwrite", action="store_true",
+                       help="replace an existing DIR that is a run folder holding only the run's files")
     train.add_argument("--method", choices=list(METHODS), help="training method (default paper)")
     train.add_argument("--system", choices=list(SYSTEMS),
                        help="the plant (default gumowski-mira, the paper's; see below)")
@@ -172,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the units the learner sees the plant in (default: the system's, see below)")
     train.add_argument("--config", type=Path, metavar="SUMMARY",
                        help="repeat the run recorded in SUMMARY (a summary.json, or its folder)")
-    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument("--quiet", action="store_true",
+                       help="no progress bar (drawn only where stderr is a terminal) and no notes")
     learning = train.add_argument_group("learning (Sec. IV; defaults are the paper's)")
     learning.add_argument("--sigma", dest="ou_sigma", type=_nonnegative, metavar="SIGMA",
                           help=f"OU noise scale sigma (default {Config.ou_sigma})")
@@ -362,8 +366,6 @@ def _cmd_estimate(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from .progress_log import CsvProgressLog
-
     out: Path = args.out
     config, build, system_name, recorded_seeds = _train_setup(args)
     if config.device != "cpu":
@@ -381,18 +383,39 @@ def _cmd_train(args) -> int:
     check_out_dir(out, args.overwrite)
     _check_fits_memory(config, args.learners or len(recorded_seeds or ()) or 1)
     seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
-    config, task = build()
+    run = RunWriter(out, overwrite=args.overwrite)
+    try:
+        with run:    # the lock beside DIR, then the temporary folder the run is made in
+            result, summary = _train_into(run, args, build, seeds, system_name)
+    except BaseException as error:
+        if run.kept is not None:     # named in the one line that main prints
+            error.kept_progress_log = run.kept
+        raise
+    if "progress.csv" not in summary["files"]:
+        print(f"{PROG}: warning: the progress log was removed while the run trained", file=sys.stderr)
+    mean, ci99 = summary["mean"], summary["ci99"]
+    written = ["summary.json", "history.npz"] + (["progress.csv"] if "progress.csv" in summary["files"] else [])
+    print(f"wrote {', '.join(f'{out}/{name}' for name in written)} and {len(seeds)} controller(s) in "
+          f"{out}/controllers ({result.wall_time_s:.1f} s)")
+    lo_hi = ci99["capture_fraction"]
+    print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
+          + (f" (99% CI {lo_hi[0]:.3f}..{lo_hi[1]:.3f})" if lo_hi else "")
+          + f", final distance to the true fixed point {_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
+          + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
+    return 0
 
+
+def _train_into(run: RunWriter, args, build, seeds: list[int], system_name: str):
+    """Estimate the region, train with the progress log in the run's temporary folder, and publish
+    the run: ``(result, summary)``."""
     from ..ours.methods import train
     from .parallel import evaluations_on_cores
+    from .progress_log import CsvProgressLog
 
+    config, task = build()
     if not args.quiet:       # the engine's notes (compiling once; a plant on the reference engine), one line each
         _log_to_stderr()
-
-    # DIR appears only when the run is done (write_run): the progress CSV lives beside it meanwhile
-    absolute = out.resolve()
-    absolute.parent.mkdir(parents=True, exist_ok=True)
-    progress_path = absolute.with_name(absolute.name + ".progress.csv")
+    progress_path = run.folder / "progress.csv"
     try:
         log = CsvProgressLog(progress_path, seeds)
     except OSError as error:
@@ -401,23 +424,10 @@ def _cmd_train(args) -> int:
           f"progress: {os.path.relpath(progress_path)}", flush=True)
     # the compiled engine on every core; the reference engine's torch on one CPU thread, with the greedy
     # evaluations beside the training on more than one core (the same numbers; the progress log then
-    # follows one behaviour behind)
-    result = train(config, seeds, task=task, progress=not args.quiet, hooks=[log],
+    # follows one behind). The bar only where stderr is a terminal.
+    result = train(config, seeds, task=task, progress=not args.quiet and sys.stderr.isatty(), hooks=[log],
                    evaluations=evaluations_on_cores(config, task.system))
-    summary = write_run(result, out, overwrite=args.overwrite)
-    try:
-        os.replace(progress_path, absolute / "progress.csv")
-    except OSError as error:  # e.g. removed while the run trained: the run itself is written
-        print(f"{PROG}: warning: could not move the progress log into {out}: {error}", file=sys.stderr)
-    mean, ci99 = summary["mean"], summary["ci99"]
-    print(f"wrote {out}/summary.json, {out}/history.npz, {out}/progress.csv and {len(seeds)} controller(s) in "
-          f"{out}/controllers ({result.wall_time_s:.1f} s)")
-    lo_hi = ci99["capture_fraction"]
-    print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
-          + (f" (99% CI {lo_hi[0]:.3f}..{lo_hi[1]:.3f})" if lo_hi else "")
-          + f", final distance to the true fixed point {_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
-          + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
-    return 0
+    return result, run.publish(result)
 
 
 def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> dict:
@@ -543,7 +553,9 @@ class _Terminated(KeyboardInterrupt):
 def _signals_as_interrupts():
     """While the command runs: SIGTERM and SIGHUP raise :class:`_Terminated` and SIGINT raises
     ``KeyboardInterrupt``, each once: a repeat while the cleanup runs is ignored, so the cleanup
-    finishes. Signals that are ignored (``nohup``) or handled by someone else are left alone."""
+    finishes. Signals that are ignored (``nohup``) or handled by someone else are left alone; the
+    package's start-up handler of the ``chaos-naf`` command (``chaos_naf_start_up``, see
+    :mod:`chaos_naf`) is replaced while the command runs and put back after."""
     import signal
     import threading
 
@@ -564,7 +576,9 @@ def _signals_as_interrupts():
         if signum is None:
             continue
         current = signal.getsignal(signum)
-        if current is signal.SIG_IGN or (signum == signal.SIGINT and current is not signal.default_int_handler):
+        start_up = getattr(current, "chaos_naf_start_up", False)
+        if not start_up and (current is signal.SIG_IGN
+                             or (signum == signal.SIGINT and current is not signal.default_int_handler)):
             continue
         previous[signum] = current
         signal.signal(signum, handler)
@@ -573,6 +587,109 @@ def _signals_as_interrupts():
     finally:
         for signum, current in previous.items():
             signal.signal(signum, current if current is not None else signal.SIG_DFL)
+
+
+_CLOSED = "closed when the command started"
+
+
+class _Output:
+    """``sys.stdout`` or ``sys.stderr`` while a command runs. What cannot be written (a closed pipe,
+    a full device, a terminal that is gone) is dropped, and the first failure recorded; when the
+    stream is the process's own (``sys.__stdout__``, ``sys.__stderr__``) its file descriptor is
+    then pointed at the null device, so that what the stream still holds is dropped too when the
+    interpreter ends, without an error. ``failure`` is None while all went out."""
+
+    def __init__(self, stream, name: str):
+        self.stream, self.name = stream, name
+        self.failure: str | None = None if stream is not None else _CLOSED
+
+    def write(self, text: str) -> int:
+        if self.failure is None:
+            try:
+                self.stream.write(text)
+            except (OSError, ValueError) as error:
+                self._failed(error)
+        return len(text)
+
+    def flush(self) -> None:
+        if self.failure is None:
+            try:
+                self.stream.flush()
+            except (OSError, ValueError) as error:
+                self._failed(error)
+
+    def _failed(self, error: Exception) -> None:
+        self.failure = getattr(error, "strerror", None) or _one_line(error) or type(error).__name__
+        if self.stream is not sys.__stdout__ and self.stream is not sys.__stderr__:
+            return
+        try:
+            descriptor = self.stream.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+        except (OSError, ValueError, AttributeError):
+            return
+        try:
+            os.dup2(null, descriptor)
+        except OSError:
+            pass
+        finally:
+            os.close(null)
+
+    def isatty(self) -> bool:
+        try:
+            return self.failure is None and self.stream.isatty()
+        except (OSError, ValueError, AttributeError):
+            return False
+
+    def fileno(self) -> int:
+        if self.stream is None:
+            raise OSError(9, "Bad file descriptor")
+        return self.stream.fileno()
+
+    @property
+    def encoding(self) -> str:
+        return getattr(self.stream, "encoding", None) or "utf-8"
+
+    @property
+    def errors(self) -> str:
+        return getattr(self.stream, "errors", None) or "strict"
+
+    def __getattr__(self, name: str):     # anything else a writer asks of a stream (name, mode, buffer, ...)
+        if name == "stream":
+            raise AttributeError(name)
+        return getattr(self.stream, name)
+
+
+@contextlib.contextmanager
+def _outputs():
+    """``sys.stdout`` and ``sys.stderr`` as :class:`_Output` while the block runs, flushed and put
+    back after; yields the two."""
+    saved = sys.stdout, sys.stderr
+    stdout, stderr = _Output(sys.stdout, "stdout"), _Output(sys.stderr, "stderr")
+    sys.stdout, sys.stderr = stdout, stderr
+    try:
+        yield stdout, stderr
+    finally:
+        stdout.flush()
+        stderr.flush()
+        sys.stdout, sys.stderr = saved
+
+
+def _delivered(status: int, stdout: _Output, stderr: _Output) -> int:
+    """``status``, or 1 when it is 0 and stdout or stderr failed: then one line on stderr naming
+    what failed (none when stderr is what failed). A command that failed otherwise has said so in
+    its own line and keeps its status."""
+    stdout.flush()
+    stderr.flush()
+    failed = [stream for stream in (stdout, stderr) if stream.failure is not None]
+    if not failed or status != 0:
+        return status
+    if stderr.failure is None:
+        name, failure = failed[0].name, failed[0].failure
+        stderr.write(f"{PROG}: error: {name} is closed; run the command with an open {name} (e.g. >/dev/null)\n"
+                     if failure == _CLOSED else
+                     f"{PROG}: error: could not write to {name} ({failure}); the output is incomplete\n")
+        stderr.flush()
+    return 1
 
 
 def _check_fits_memory(config: Config, n_learners: int) -> None:
@@ -594,59 +711,109 @@ def _checked_seeds(seeds) -> list[int]:
 
 
 def _log_to_stderr() -> None:
-    """The package's notes (the ``chaos_naf`` logger, INFO and up) as ``chaos-naf: ...`` lines on stderr."""
+    """The package's notes (the ``chaos_naf`` logger, INFO and up) as ``chaos-naf: ...`` lines on
+    stderr, until :func:`_stop_logging_to_stderr`."""
     import logging
 
     logger = logging.getLogger("chaos_naf")
-    if not any(getattr(h, "chaos_naf_cli", False) for h in logger.handlers):
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
-        handler.chaos_naf_cli = True
-        logger.addHandler(handler)
+    _stop_logging_to_stderr()
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    handler.chaos_naf_cli = True
+    logger.addHandler(handler)
     logger.setLevel(logging.INFO)
+
+
+def _stop_logging_to_stderr() -> None:
+    import logging
+
+    logger = logging.getLogger("chaos_naf")
+    for handler in [h for h in logger.handlers if getattr(h, "chaos_naf_cli", False)]:
+        logger.removeHandler(handler)
 
 
 def _one_line(message) -> str:
     return " ".join(str(message).split())
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status: 0, 2 for bad input (one line
-    ``chaos-naf: error: ...`` on stderr, nothing written), 130 on Ctrl-C, 143 on SIGTERM (129 on
-    SIGHUP), after removing what the interrupted command had begun to write."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    with _signals_as_interrupts(), warnings.catch_warnings():
-        warnings.filterwarnings("ignore", module=r"torch(\.|$)")   # torch's notices are not ours to print
+def _kept(stop: BaseException) -> str:
+    path = getattr(stop, "kept_progress_log", None)
+    return "" if path is None else f"; the progress log so far is kept in {str(path)!r}"
+
+
+def _interrupt_behind(error: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM (:class:`_Terminated`) that caused ``error``, directly or through its
+    causes (numba reports a ``KeyboardInterrupt`` raised in a callback as a ``SystemError``)."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _stopped(stop: KeyboardInterrupt) -> int:
+    """The one line and the status of Ctrl-C (130), SIGTERM (143) or SIGHUP (129)."""
+    if isinstance(stop, _Terminated):
+        print(f"{PROG}: terminated by signal {stop.signum}{_kept(stop)}", file=sys.stderr)
+        return 128 + stop.signum
+    print(f"{PROG}: interrupted{_kept(stop)}", file=sys.stderr)
+    return 130
+
+
+def _command(argv: list[str]) -> int:
+    """Parse ``argv`` and run its command: its exit status, every failure turned into one line."""
+    try:
+        parser = build_parser()
         try:
-            parser = build_parser()
-            try:
-                args = parser.parse_args(argv)
-            except SystemExit as stop:  # --help and --version
-                return int(stop.code or 0) if not isinstance(stop.code, str) else 2
-            return COMMANDS[args.command](args)
-        except (CliError, RunFolderError) as error:
-            print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
-            return 2
-        except _Terminated as stop:
-            print(f"{PROG}: terminated by signal {stop.signum}", file=sys.stderr)
-            return 128 + stop.signum
-        except KeyboardInterrupt:
-            print(f"{PROG}: interrupted", file=sys.stderr)
-            return 130
-        except MemoryError as error:
-            print(f"{PROG}: error: out of memory ({_one_line(error) or 'an allocation failed'}); use smaller "
-                  f"settings (fewer learners, starts, steps or observations)", file=sys.stderr)
-            return 2
-        except RuntimeError as error:   # torch's allocator reports memory as a RuntimeError
-            if "allocate" not in str(error):
-                raise
-            print(f"{PROG}: error: out of memory ({_one_line(error)[:200]}); use smaller settings (fewer "
-                  f"learners, starts, steps or observations)", file=sys.stderr)
-            return 2
-        except BrokenPipeError:  # e.g. `chaos-naf estimate --json | head -c 100`
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-            return 1
+            args = parser.parse_args(argv)
+        except SystemExit as stop:  # --help and --version
+            return int(stop.code or 0) if not isinstance(stop.code, str) else 2
+        return COMMANDS[args.command](args)
+    except (CliError, RunFolderError) as error:
+        print(f"{PROG}: error: {_one_line(error)}{_kept(error)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as stop:
+        return _stopped(stop)
+    except SystemError as error:    # a compiled kernel that called back into Python as the signal arrived
+        stop = _interrupt_behind(error)
+        if stop is None:
+            raise
+        stop.kept_progress_log = getattr(error, "kept_progress_log", None)
+        return _stopped(stop)
+    except MemoryError as error:
+        print(f"{PROG}: error: out of memory ({_one_line(error) or 'an allocation failed'}); use smaller "
+              f"settings (fewer learners, starts, steps or observations)", file=sys.stderr)
+        return 2
+    except RuntimeError as error:   # torch's allocator reports memory as a RuntimeError
+        if "allocate" not in str(error):
+            raise
+        print(f"{PROG}: error: out of memory ({_one_line(error)[:200]}); use smaller settings (fewer "
+              f"learners, starts, steps or observations)", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # a pipe other than stdout's (whose failures _Output records)
+        return 1
+    finally:
+        _stop_logging_to_stderr()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status: 0; 2 for bad input (one line
+    ``chaos-naf: error: ...`` on stderr, nothing written); 130 on Ctrl-C, 143 on SIGTERM (129 on
+    SIGHUP), after removing what the interrupted command had begun to write; 1 when stdout or stderr
+    is closed when it starts (before any work) or cannot be written to (a closed pipe, a full
+    device): what cannot be written is dropped, the command goes on, and one line on stderr names
+    the stream (none when stderr is what failed)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        with _signals_as_interrupts(), _outputs() as (stdout, stderr), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module=r"torch(\.|$)")   # torch's notices are not ours to print
+            if stdout.failure is not None or stderr.failure is not None:    # closed when the command starts
+                return _delivered(0, stdout, stderr)
+            return _delivered(_command(argv), stdout, stderr)
+    except KeyboardInterrupt as stop:   # while the handlers or the streams were being set up or put back
+        return _stopped(stop)
 
 
 if __name__ == "__main__":

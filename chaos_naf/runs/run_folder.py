@@ -2,14 +2,17 @@
 
 ====================================  =======================================================
 ``summary.json``                      x̂_f, D, the config, the system, one object per learner,
-                                      mean and 99 % t-interval over learners
+                                      mean and 99 % t-interval over learners, and ``files``:
+                                      every file of the run, by its path in the folder
 ``history.npz``                       every per-behaviour record, each an array (M, E)
+``progress.csv``                      the progress log, as ``chaos-naf train`` wrote it while it
+                                      trained (:mod:`chaos_naf.runs.progress_log`)
 ``controllers/learner_XXX.pt``        one controller file per learner
 ====================================  =======================================================
 
-A folder is written as a temporary sibling and renamed into place at the end (:func:`write_run`),
-so an interrupted run leaves no half-written folder. :class:`RunFolderError` (a ``ValueError``)
-reports a problem with a folder in one line.
+A run is made in a temporary sibling and renamed into place at the end (:class:`RunWriter`,
+:func:`write_run`), so an interrupted run leaves no half-written folder. :class:`RunFolderError`
+(a ``ValueError``) reports a problem with a folder in one line.
 
 What a run folder promises:
 
@@ -17,15 +20,25 @@ What a run folder promises:
   an empty name, the working folder or one of its parents, the package or one of its parents or a
   folder inside it, the home folder, a symbolic link, an existing non-folder (a file, a device, a
   pipe), a mount point (another filesystem: it cannot be renamed), a non-empty folder without
-  ``--overwrite``, and a place where a real probe (a folder created, written, renamed and removed
-  beside the target) fails, whatever ``os.access`` says;
-* temporary siblings are named ``.DIR.tmp-HOST-PID-RANDOM`` (the run being written) and
-  ``.DIR.old-HOST-PID-RANDOM`` (the replaced run while the new one is moved in); those of this host
-  whose process is gone are removed by the next check of the same target (a replaced run whose
-  successor never arrived is restored first);
+  ``--overwrite`` and, with it, a folder that is not a run or holds anything, at any depth, that
+  its ``summary.json`` does not list as the run's (:func:`foreign_content`), and a place where a
+  real probe (a folder created, written, renamed and removed beside the target) fails, whatever
+  ``os.access`` says;
+* a run creates beside DIR only these, never through a symbolic link: the lock ``.DIR.lock``
+  (``O_CREAT | O_EXCL``; one run per DIR at a time: it names its holder, host and PID, and a stale
+  one, whose process on this host is gone, is taken over), the temporary folder
+  ``.DIR.tmp-HOST-PID-RANDOM`` (``mkdir``; the run being made, its progress log included),
+  ``.DIR.old-HOST-PID-RANDOM`` (the replaced run while the new one is moved in), the probe
+  ``.DIR.probe-HOST-PID-RANDOM`` (``mkdir``), and the visible ``DIR.unpublished-TIME-PID`` and
+  ``DIR.progress-TIME-PID.csv`` below (their names made first by ``mkdir`` or ``O_EXCL``);
+  temporary siblings of this host whose process is gone are removed by the next check of the same
+  target (a replaced run whose successor never arrived is restored first);
 * :func:`write_run` publishes with signals held back: the old folder is renamed aside only after
-  the new one is complete, and restored if the new one cannot be moved in; a finished run that
-  cannot be moved in is kept, visible, as ``DIR.unpublished-...`` and the error names it;
+  the new one is complete (and only when it is empty or, with ``overwrite``, a run holding nothing
+  else, checked again at that moment), and restored if the new one cannot be moved in; a finished
+  run that cannot be moved in is kept, visible, as ``DIR.unpublished-TIME-PID`` and the error names
+  it; a run that ends before it is written (an error, an interruption) keeps its progress log as
+  ``DIR.progress-TIME-PID.csv`` (:attr:`RunWriter.kept`) and removes everything else it made;
 * :func:`path_inside` resolves a path a summary names against its run folder and refuses an
   absolute one or one that leaves the folder (``..``, symbolic links), so ``evaluate`` reads only
   files inside the folder.
@@ -33,6 +46,7 @@ What a run folder promises:
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import re
@@ -42,7 +56,7 @@ import signal
 import stat
 import threading
 import time
-from pathlib import Path, PurePath
+from pathlib import Path, PurePath, PurePosixPath
 
 import numpy as np
 
@@ -52,9 +66,10 @@ from ..paper.controller import Controller
 from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, write_text_atomically
 from .outcomes import mean_confidence_interval
 
-__all__ = ["RunFolderError", "FINAL_METRICS", "check_out_dir", "write_run", "read_summary", "learner_rows",
-           "aggregate", "SUMMARY_FORMAT", "path_inside", "load_controllers", "remove_stale_temporaries",
-           "MAX_SUMMARY_BYTES", "check_evaluation_fits"]
+__all__ = ["RunFolderError", "FINAL_METRICS", "check_out_dir", "write_run", "RunWriter", "read_summary",
+           "learner_rows", "aggregate", "SUMMARY_FORMAT", "path_inside", "load_controllers",
+           "remove_stale_temporaries", "MAX_SUMMARY_BYTES", "check_evaluation_fits", "recorded_files",
+           "foreign_content", "LOCK_FORMAT"]
 
 #: The largest summary.json ``evaluate`` reads (a 100-learner summary is well under a megabyte).
 MAX_SUMMARY_BYTES = 64 * 2 ** 20
@@ -62,6 +77,12 @@ MAX_SUMMARY_BYTES = 64 * 2 ** 20
 _PACKAGE = Path(__file__).resolve().parent.parent
 
 SUMMARY_FORMAT = "chaos_naf.training"
+
+#: The ``format`` of a run's lock file ``.DIR.lock``.
+LOCK_FORMAT = "chaos_naf.run_lock"
+
+#: Open flags that refuse a symbolic link as the last part of a path (where the system has them).
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 
 #: Final metrics of each learner that summary.json aggregates (mean and 99% t-interval).
 FINAL_METRICS = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point",
@@ -174,6 +195,93 @@ def _target(out) -> Path:
     return real
 
 
+def _tree(folder: Path, below: str = ""):
+    """``(relative path, os.DirEntry)`` of everything under ``folder``, by name, each folder just
+    before what it holds (a consumer that stops there reads no further); links are not followed."""
+    with os.scandir(folder / below if below else folder) as scan:
+        entries = sorted(scan, key=lambda entry: entry.name)
+    for entry in entries:
+        relative = f"{below}/{entry.name}" if below else entry.name
+        yield relative, entry
+        if entry.is_dir(follow_symlinks=False):
+            yield from _tree(folder, relative)
+
+
+def _is_clean_relative(name) -> bool:
+    """True for a relative POSIX path of plain parts (no ``.``, ``..``, empty part or backslash)."""
+    if not isinstance(name, str) or not name or "\\" in name or "\0" in name:
+        return False
+    path = PurePosixPath(name)
+    return not path.is_absolute() and path.as_posix() == name and all(part not in (".", "..") for part in path.parts)
+
+
+def _read_small_regular_file(path: Path, limit: int) -> bytes | None:
+    """The bytes of ``path`` when it is a regular file (not a link, a pipe or a device) of at most
+    ``limit`` bytes; None otherwise (a device is never opened, a pipe never waited on)."""
+    try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):
+            return None
+        handle = os.open(path, os.O_RDONLY | _NOFOLLOW | getattr(os, "O_NONBLOCK", 0))
+    except OSError:
+        return None
+    try:
+        info = os.fstat(handle)
+        if not stat.S_ISREG(info.st_mode) or info.st_size > limit:
+            return None
+        with os.fdopen(handle, "rb", closefd=False) as stream:
+            return stream.read(limit + 1)
+    except OSError:
+        return None
+    finally:
+        os.close(handle)
+
+
+def recorded_files(folder) -> set[str] | None:
+    """The files a run folder records as its own: the ``files`` of its ``summary.json`` (which
+    lists itself). None when ``folder`` holds no such summary (a regular file of at most
+    :data:`MAX_SUMMARY_BYTES`, of :data:`SUMMARY_FORMAT`, listing clean relative paths)."""
+    data = _read_small_regular_file(Path(folder) / "summary.json", MAX_SUMMARY_BYTES)
+    if data is None:
+        return None
+    try:
+        summary = json.loads(data.decode("utf-8"))
+    except (ValueError, RecursionError):
+        return None
+    files = summary.get("files") if isinstance(summary, dict) and summary.get("format") == SUMMARY_FORMAT else None
+    if not isinstance(files, list) or not all(_is_clean_relative(name) for name in files):
+        return None
+    return set(files) if "summary.json" in files else None
+
+
+def foreign_content(folder) -> str | None:
+    """None when ``folder`` is empty, or is a run folder holding nothing but files its summary
+    records (:func:`recorded_files`: regular files, not links) and the folders they are in, at any
+    depth; else what it holds besides, as words for an error line."""
+    folder = Path(folder)
+    if folder.is_symlink() or not folder.is_dir():
+        return "is not a folder"
+    entries = _tree(folder)
+    try:
+        first = next(entries, None)
+        if first is None:
+            return None
+        files = recorded_files(folder)
+        if files is None:
+            return (f"is not a run folder (it holds {first[0]!r} and no summary.json of chaos-naf train that "
+                    f"lists a run's files)")
+        folders = {str(parent) for name in files for parent in PurePosixPath(name).parents if str(parent) != "."}
+        for relative, entry in itertools.chain([first], entries):
+            ours = (relative in folders if entry.is_dir(follow_symlinks=False)
+                    else relative in files and entry.is_file(follow_symlinks=False))
+            if not ours:
+                return f"holds {relative!r}, which no run wrote"
+    except OSError as error:
+        return f"cannot be read ({error.strerror or error})"
+    except RecursionError:
+        return "cannot be read (its folders are nested too deep)"
+    return None
+
+
 def check_out_dir(out, overwrite: bool) -> Path:
     """Refuse (:class:`RunFolderError`, one line) an output folder that cannot take a run, before
     anything is trained: see the module's docstring. Removes stale temporary siblings of the same
@@ -192,11 +300,10 @@ def check_out_dir(out, overwrite: bool) -> Path:
             raise RunFolderError(f"--out {text!r} cannot be read ({error.strerror or error})") from None
         if non_empty and not overwrite:
             raise RunFolderError(f"--out {text!r} exists and is not empty; pass --overwrite to replace it")
-        folders = sorted(entry.name for entry in real.iterdir() if entry.is_dir() and entry.name != "controllers")
-        if folders:
-            raise RunFolderError(f"--out {text!r} holds folders other than a run's ({', '.join(folders[:3])}"
-                                 f"{', ...' if len(folders) > 3 else ''}); --overwrite replaces only a run folder "
-                                 f"or a folder of files, so remove it yourself or name another one")
+        foreign = foreign_content(real)
+        if foreign is not None:
+            raise RunFolderError(f"--out {text!r} {foreign}; --overwrite replaces only a run folder holding "
+                                 f"nothing but the run's files")
         parent_mode = os.stat(real.parent)
         if (parent_mode.st_mode & stat.S_ISVTX and hasattr(os, "geteuid") and os.geteuid() != 0
                 and os.lstat(real).st_uid != os.geteuid() and parent_mode.st_uid != os.geteuid()):
@@ -222,7 +329,7 @@ def _probe(folder: Path, name: str, text: str) -> None:
     try:
         os.mkdir(probe)
         created.append(probe)
-        with open(probe / "probe", "wb") as stream:
+        with open(probe / "probe", "xb") as stream:
             created.insert(0, probe / "probe")
             stream.write(b"chaos_naf write probe\n" * 64)
             stream.flush()
@@ -264,26 +371,55 @@ def _signals_held():
             signal.raise_signal(pending[0])
 
 
+def _keep_beside(source: Path, out: Path, kind: str, suffix: str = "") -> Path | None:
+    """Move ``source`` (a file or a folder) to a new visible sibling of ``out``,
+    ``OUT.KIND-TIME-PID`` + ``suffix``: the name is first made by this process alone (an empty folder
+    or file, created exclusively; a random part is added when the name is taken), then ``source``
+    is renamed onto it. Returns the new path, or None when ``source`` cannot be moved."""
+    stamp = f"{out.name}.{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    is_folder = source.is_dir() and not source.is_symlink()
+    for extra in ("", *(f"-{secrets.token_hex(4)}" for _ in range(4))):
+        keep = out.with_name(stamp + extra + suffix)
+        try:
+            if is_folder:
+                os.mkdir(keep)
+            else:
+                os.close(os.open(keep, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o600))
+        except FileExistsError:
+            continue
+        except OSError:
+            return None
+        try:
+            os.rename(source, keep)
+        except OSError:
+            with contextlib.suppress(OSError):
+                keep.rmdir() if is_folder else keep.unlink()
+            return None
+        return keep
+    return None
+
+
 def _unpublished(temporary: Path, out: Path) -> Path:
     """Rename a finished run that cannot take its place to a visible sibling (or leave it)."""
-    keep = out.with_name(f"{out.name}.unpublished-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
-    try:
-        os.rename(temporary, keep)
-    except OSError:
-        return temporary
-    return keep
+    return _keep_beside(temporary, out, "unpublished") or temporary
 
 
 def _publish(temporary: Path, out: Path, overwrite: bool = True) -> None:
-    """Move the finished ``temporary`` folder to ``out`` (replacing an existing one when
-    ``overwrite``). The old one is renamed aside only now and restored if the new one cannot
-    follow; a finished run that cannot be moved in is kept as a visible ``OUT.unpublished-...``
+    """Move the finished ``temporary`` folder to ``out``, which may be missing, an empty folder or,
+    when ``overwrite``, a run folder holding nothing else (:func:`foreign_content`, checked here
+    again). The old one is renamed aside only here, and restored if the new one cannot follow; a
+    finished run that cannot be moved in is kept as a visible ``OUT.unpublished-TIME-PID``
     sibling, named in the error."""
     with _signals_held():
-        if not overwrite and os.path.lexists(out) and (not out.is_dir() or any(out.iterdir())):
-            keep = _unpublished(temporary, out)
-            raise RunFolderError(f"--out {str(out)!r} appeared while this run trained and is not empty; the "
-                                 f"new run is kept in {str(keep)!r}")
+        if os.path.lexists(out):
+            if not overwrite:
+                problem = (None if out.is_dir() and not out.is_symlink() and not any(out.iterdir())
+                           else "appeared while this run trained and is not empty")
+            else:
+                problem = foreign_content(out)
+            if problem is not None:
+                keep = _unpublished(temporary, out)
+                raise RunFolderError(f"--out {str(out)!r} {problem}; the new run is kept in {str(keep)!r}")
         trash = None
         try:
             if os.path.lexists(out):
@@ -299,6 +435,230 @@ def _publish(temporary: Path, out: Path, overwrite: bool = True) -> None:
                                  f"({error.strerror or error}); it is kept in {str(keep)!r}") from None
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------- the lock
+def _lock_path(out: Path) -> Path:
+    return out.with_name(f".{out.name}.lock")
+
+
+def _flock(handle: int, wait: bool) -> bool:
+    """``fcntl.flock`` on ``handle`` for this process: False when another process holds it; True
+    also where the system or the filesystem has no such locks (the holder's PID then decides)."""
+    try:
+        import fcntl
+    except ImportError:
+        return True
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def _holder(handle: int) -> tuple[str, int] | None:
+    """``(host, pid)`` that an open lock file names, or None when it names none (empty, cut short, or
+    not a lock of chaos-naf)."""
+    try:
+        data = json.loads(os.pread(handle, 4096, 0).decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(data, dict) or data.get("format") != LOCK_FORMAT:
+        return None
+    host, pid = data.get("host"), data.get("pid")
+    if not isinstance(host, str) or not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return None
+    return host, pid
+
+
+def _same_file(handle: int, path: Path) -> bool:
+    """True while ``path`` is still the file ``handle`` has open (not removed or replaced)."""
+    try:
+        opened, named = os.fstat(handle), os.lstat(path)
+    except OSError:
+        return False
+    return (opened.st_dev, opened.st_ino) == (named.st_dev, named.st_ino)
+
+
+def _take_over(path: Path, mine: bytes, where: str):
+    """Take over the existing lock ``path`` when its holder is gone: its process on this host no
+    longer runs and (where the filesystem has ``flock``) nobody holds it. Returns the open handle,
+    the lock rewritten to name this process; or the reason to wait and look again (the lock went or
+    was replaced, or names nobody yet); raises :class:`RunFolderError` when a live run holds it or
+    it is not a lock of chaos-naf."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return "went away"
+    except OSError as error:
+        raise RunFolderError(f"{where}: its lock {str(path)!r} cannot be read ({error.strerror or error})") from None
+    if not stat.S_ISREG(mode):
+        kind = "a folder" if stat.S_ISDIR(mode) else _kind_of(path)
+        raise RunFolderError(f"{where}: {str(path)!r}, where its lock goes, is {kind}, not a lock of chaos-naf; "
+                             f"remove it if no run is writing there")
+    flags, writable = _NOFOLLOW | getattr(os, "O_NONBLOCK", 0), True
+    try:
+        try:
+            handle = os.open(path, os.O_RDWR | flags)
+        except PermissionError:     # another user's: it can still name its holder
+            handle, writable = os.open(path, os.O_RDONLY | flags), False
+    except FileNotFoundError:
+        return "went away"
+    except OSError as error:
+        raise RunFolderError(f"{where}: its lock {str(path)!r} cannot be opened ({error.strerror or error})") from None
+    try:
+        free = _flock(handle, wait=False)
+        if not _same_file(handle, path):
+            return "was replaced"
+        holder = _holder(handle)
+        if holder is None:
+            if os.fstat(handle).st_size == 0:
+                return "names no holder (it is empty)"
+            raise RunFolderError(f"{where}: {str(path)!r}, where its lock goes, is not a lock of chaos-naf; "
+                                 f"remove it if no run is writing there")
+        host, pid = holder
+        if not (free and owner_is_gone(host, pid)):
+            raise RunFolderError(f"{where} is being written by another run (process {pid} on host {host!r}, lock "
+                                 f"{str(path)!r}); wait for it to end or name another folder")
+        if not writable:
+            raise RunFolderError(f"{where}: the lock {str(path)!r} of a run that is gone cannot be taken over (it "
+                                 f"is not this user's); remove it")
+        os.ftruncate(handle, 0)
+        os.pwrite(handle, mine, 0)
+        os.fsync(handle)
+        taken, handle = handle, None
+        return taken
+    finally:
+        if handle is not None:
+            os.close(handle)
+
+
+def _take_lock(out: Path) -> int:
+    """Hold the lock of ``out``: the file ``.OUT.lock`` beside it, created exclusively (never
+    through a link) and naming this process (:data:`LOCK_FORMAT`, host and PID), ``flock``-ed while
+    it is held; a stale one is taken over (:func:`_take_over`). Returns its open handle
+    (:func:`_release_lock`); a lock held by a live run is a one-line :class:`RunFolderError`."""
+    path = _lock_path(out)
+    where = f"--out {str(out)!r}"
+    mine = (dumps_json({"format": LOCK_FORMAT, "host": host_name(), "pid": os.getpid()}) + "\n").encode()
+    reason = "keeps changing"
+    for _ in range(50):
+        try:
+            handle = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o666)
+        except FileExistsError:
+            outcome = _take_over(path, mine, where)
+            if isinstance(outcome, int):
+                return outcome
+            reason = outcome
+            time.sleep(0.02)
+            continue
+        except OSError as error:
+            raise RunFolderError(f"{where}: cannot create its lock {str(path)!r} ({error.strerror or error})") from None
+        try:
+            os.write(handle, mine)
+            _flock(handle, wait=True)   # another run may look at it a moment, and lets it go
+        except BaseException:
+            _release_lock(handle, path)
+            raise
+        return handle
+    raise RunFolderError(f"{where}: its lock {str(path)!r} {reason}; remove it if no run is writing there")
+
+
+def _release_lock(handle: int, path: Path) -> None:
+    """Remove the lock ``path`` (when it is still the file this process holds) and let it go."""
+    try:
+        if _same_file(handle, path):
+            os.unlink(path)
+    except OSError:
+        pass
+    finally:
+        os.close(handle)
+
+
+# ------------------------------------------------------------------------------ writing a run
+class RunWriter:
+    """A run being made, as a context manager::
+
+        with RunWriter(out, overwrite=False) as run:
+            log = CsvProgressLog(run.folder / "progress.csv", seeds)    # optional
+            result = train(...)
+            summary = run.publish(result)
+
+    Entering takes the lock of ``out`` (``.OUT.lock``, :func:`_take_lock`: one run per folder at a
+    time) and creates the temporary folder ``run.folder`` (``.OUT.tmp-HOST-PID-RANDOM``, with any
+    missing parents of ``out``), where the caller may write the progress log; :meth:`publish`
+    writes the run into it and moves it into place (:func:`_publish`). Leaving removes the lock;
+    when the block ends before the run is handed to :func:`_publish` (an exception, an
+    interruption), it also removes the temporary folder and the parents it made, and keeps the
+    progress log, if there is one, as ``OUT.progress-TIME-PID.csv`` (:attr:`kept`)."""
+
+    def __init__(self, out, *, overwrite: bool = True):
+        self.out = _target(out)
+        self.overwrite = bool(overwrite)
+        self.folder: Path | None = None
+        self.kept: Path | None = None
+        self._lock: int | None = None
+        self._made: list[Path] = []
+        self._handed_over = False
+
+    def __enter__(self) -> "RunWriter":
+        out = self.out
+        if os.path.lexists(out) and (out.is_symlink() or not out.is_dir()):
+            raise RunFolderError(f"--out {str(out)!r} exists and is {_kind_of(out)}, not a folder")
+        try:
+            missing, folder = [], out.parent
+            while not os.path.lexists(folder):
+                missing.append(folder)
+                folder = folder.parent
+            for folder in reversed(missing):
+                os.mkdir(folder)
+                self._made.insert(0, folder)
+            self._lock = _take_lock(out)
+            temporary = out.with_name(f".{out.name}.tmp-{owner_tag()}")
+            os.mkdir(temporary)   # the usual mode (0777 less the umask), like the folder it becomes
+            self.folder = temporary
+            _ACTIVE.add(str(temporary))
+        except OSError as error:
+            self._end(failed=True)
+            raise RunFolderError(f"--out {str(out)!r}: cannot create {str(error.filename or out)!r} "
+                                 f"({error.strerror or error})") from None
+        except BaseException:
+            self._end(failed=True)
+            raise
+        return self
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        self._end(failed=not self._handed_over)
+        return False
+
+    def publish(self, result: TrainingResult) -> dict:
+        """Write ``result`` into the temporary folder (with the files already there, such as the
+        progress log, listed in the summary as the run's) and move it into place. Returns the
+        summary."""
+        if self.folder is None or self._handed_over:
+            raise RuntimeError("RunWriter.publish: use it once, inside its with block")
+        summary = _write_folder(result, result.config, list(result.seeds), self.folder)
+        self._handed_over = True    # from here the folder is in place, or kept and named in the error
+        _publish(self.folder, self.out, self.overwrite)
+        return summary
+
+    def _end(self, failed: bool) -> None:
+        if self.folder is not None:
+            if failed:
+                log = self.folder / "progress.csv"
+                if log.is_file() and not log.is_symlink():
+                    self.kept = _keep_beside(log, self.out, "progress", ".csv")
+                shutil.rmtree(self.folder, ignore_errors=True)
+            _ACTIVE.discard(str(self.folder))
+        if self._lock is not None:
+            _release_lock(self._lock, _lock_path(self.out))
+            self._lock = None
+        if failed:
+            for folder in self._made:       # the deepest first; only while empty
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
 
 
 def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
@@ -322,80 +682,58 @@ def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
 
 
 def write_run(result: TrainingResult, out, *, overwrite: bool = True) -> dict:
-    """Write ``result`` as a run folder ``out`` (through a temporary sibling ``.OUT.tmp-HOST-PID-RANDOM``
-    renamed at the end, see :func:`_publish`); an existing ``out`` is replaced when ``overwrite``
-    (else a non-empty one that appeared meanwhile keeps the new run aside). Returns the summary."""
-    config, seeds = result.config, list(result.seeds)
-    out = _target(out)
-    if os.path.lexists(out) and not out.is_dir():
-        raise RunFolderError(f"--out {str(out)!r} exists and is {_kind_of(out)}, not a folder")
-    missing = []
-    folder = out.parent
-    while not os.path.lexists(folder):
-        missing.append(folder)
-        folder = folder.parent
-    temporary = out.with_name(f".{out.name}.tmp-{owner_tag()}")
-    _ACTIVE.add(str(temporary))
-    try:
-        summary = _write_folder(result, config, seeds, temporary, missing)
-        _publish(temporary, out, overwrite)
-    finally:
-        _ACTIVE.discard(str(temporary))
-    return summary
+    """Write ``result`` as a run folder ``out`` (through :class:`RunWriter`: the lock, a temporary
+    sibling ``.OUT.tmp-HOST-PID-RANDOM`` renamed at the end, see :func:`_publish`); an existing
+    ``out`` is replaced when ``overwrite`` and it is a run holding nothing else, else a non-empty
+    one keeps the new run aside. Returns the summary."""
+    with RunWriter(out, overwrite=overwrite) as run:
+        return run.publish(result)
 
 
-def _write_folder(result, config, seeds, temporary: Path, missing: list) -> dict:
-    """Write the run into ``temporary`` (creating the ``missing`` parents); on any failure or
-    interruption remove what was made."""
-    try:
-        for folder in reversed(missing):
-            os.mkdir(folder)
-        os.mkdir(temporary)   # the usual mode (0777 less the umask), like the folder it becomes
-        (temporary / "controllers").mkdir()
-        np.savez(temporary / "history.npz", **{k: np.asarray(v) for k, v in result.history.items()})
-        names = []
-        width = max(3, len(str(len(seeds) - 1)))
-        for i in range(len(seeds)):
-            name = f"controllers/learner_{i:0{width}d}.pt"
-            Controller.from_training(result, i).save(temporary / name)
-            names.append(name)
-        rows = learner_rows(result, names)
-        mean, ci99, count = aggregate(rows, FINAL_METRICS)
-        curve = np.asarray(result.history["learning_curve"], dtype=float)
-        curve_stats = [mean_and_interval(curve[e]) for e in range(curve.shape[0])]
-        estimate = result.task.estimate
-        summary = {
-            "format": SUMMARY_FORMAT, "format_version": 1,
-            "package_version": __version__,
-            "method": config.method,
-            "fixed_point": list(result.task.region.center),
-            "region": result.task.region.to_dict(),
-            "region_estimate": None if estimate is None else {
-                "n_kept": int(len(estimate.samples)), "n_observed": int(estimate.n_observed),
-                "clusters": [{"mean": m_.tolist(), "size": int(s_)}
-                             for m_, s_ in zip(estimate.cluster_means, estimate.cluster_sizes)]},
-            "system": {"name": result.task.system.name, "parameters": result.task.system.parameters()},
-            "config": config.to_dict(),
-            "seeds": seeds,
-            "n_learners": len(seeds),
-            "episodes": config.behaviours,
-            "wall_time_s": float(result.wall_time_s),
-            "history": "history.npz",
-            "learners": rows,
-            "mean": mean,
-            "ci99": ci99,
-            "n_finite": count,
-            "learning_curve": {"mean": [s[0] for s in curve_stats],
-                               "ci99_low": [None if s[1] is None else s[1][0] for s in curve_stats],
-                               "ci99_high": [None if s[1] is None else s[1][1] for s in curve_stats]},
-        }
-        write_text_atomically(temporary / "summary.json", dumps_json(summary, indent=2) + "\n")
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        for folder in missing:
-            with contextlib.suppress(OSError):
-                folder.rmdir()
-        raise
+def _write_folder(result, config, seeds, folder: Path) -> dict:
+    """Write the run into ``folder`` (the temporary folder of :class:`RunWriter`, which removes it
+    on any failure); the summary lists every file in it as the run's."""
+    (folder / "controllers").mkdir()
+    np.savez(folder / "history.npz", **{k: np.asarray(v) for k, v in result.history.items()})
+    names = []
+    width = max(3, len(str(len(seeds) - 1)))
+    for i in range(len(seeds)):
+        name = f"controllers/learner_{i:0{width}d}.pt"
+        Controller.from_training(result, i).save(folder / name)
+        names.append(name)
+    rows = learner_rows(result, names)
+    mean, ci99, count = aggregate(rows, FINAL_METRICS)
+    curve = np.asarray(result.history["learning_curve"], dtype=float)
+    curve_stats = [mean_and_interval(curve[e]) for e in range(curve.shape[0])]
+    estimate = result.task.estimate
+    summary = {
+        "format": SUMMARY_FORMAT, "format_version": 1,
+        "package_version": __version__,
+        "method": config.method,
+        "fixed_point": list(result.task.region.center),
+        "region": result.task.region.to_dict(),
+        "region_estimate": None if estimate is None else {
+            "n_kept": int(len(estimate.samples)), "n_observed": int(estimate.n_observed),
+            "clusters": [{"mean": m_.tolist(), "size": int(s_)}
+                         for m_, s_ in zip(estimate.cluster_means, estimate.cluster_sizes)]},
+        "system": {"name": result.task.system.name, "parameters": result.task.system.parameters()},
+        "config": config.to_dict(),
+        "seeds": seeds,
+        "n_learners": len(seeds),
+        "episodes": config.behaviours,
+        "wall_time_s": float(result.wall_time_s),
+        "history": "history.npz",
+        "learners": rows,
+        "mean": mean,
+        "ci99": ci99,
+        "n_finite": count,
+        "learning_curve": {"mean": [s[0] for s in curve_stats],
+                           "ci99_low": [None if s[1] is None else s[1][0] for s in curve_stats],
+                           "ci99_high": [None if s[1] is None else s[1][1] for s in curve_stats]},
+    }
+    written = {relative for relative, entry in _tree(folder) if not entry.is_dir(follow_symlinks=False)}
+    summary["files"] = sorted({*written, "summary.json"})
+    write_text_atomically(folder / "summary.json", dumps_json(summary, indent=2) + "\n")
     return summary
 
 
