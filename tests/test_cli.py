@@ -139,6 +139,28 @@ def test_summary_json(run_dir):
     assert summary["mean"]["max_value"] == pytest.approx(np.mean(values))
     low, high = summary["ci99"]["max_value"]
     assert low <= summary["mean"]["max_value"] <= high
+    captures = [row["capture_fraction"] for row in learners]      # a share: Wilson over the pairs, in [0, 1]
+    assert summary["mean"]["capture_fraction"] == pytest.approx(np.mean(captures))
+    low, high = summary["ci99"]["capture_fraction"]
+    assert 0.0 <= low <= summary["mean"]["capture_fraction"] <= high <= 1.0
+
+
+def test_a_share_over_few_learners_has_a_wilson_interval_inside_0_1():
+    from chaos_naf.runs.outcomes import share_confidence_interval
+    from chaos_naf.runs.run_folder import aggregate, share_and_interval
+
+    # two learners of 64 starts: Student's t with one degree of freedom gave -27.3..28.4
+    mean, (low, high), count = share_and_interval([36 / 64, 0.0, None, float("nan")], 64)
+    assert count == 2 and mean == pytest.approx(18 / 64)
+    expected = share_confidence_interval(np.arange(128) < 36, 0.99)
+    assert (low, high) == pytest.approx(expected[1:]) and 0.0 < low < mean < high < 1.0
+    assert share_and_interval([1.0, 1.0], 8)[1][1] == 1.0 and share_and_interval([1.0, 1.0], 8)[1][0] < 1.0
+    assert share_and_interval([None], 8) == (pytest.approx(float("nan"), nan_ok=True), None, 0)
+    rows = [{"capture_fraction": 0.5, "steady_abs_u": 1.0}, {"capture_fraction": 0.625, "steady_abs_u": 3.0}]
+    mean, ci, count = aggregate(rows, ("capture_fraction", "steady_abs_u"), trials=8)
+    assert 0.0 <= ci["capture_fraction"][0] and ci["capture_fraction"][1] <= 1.0
+    assert ci["steady_abs_u"][0] < 0.0 < 4.0 < ci["steady_abs_u"][1]     # other metrics: the t-interval
+    assert aggregate(rows, ("capture_fraction",))[1]["capture_fraction"][0] < 0.0   # without trials, as before
 
 
 def test_existing_output_is_refused_then_overwritten(run_dir, tmp_path, capsys):

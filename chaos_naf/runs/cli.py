@@ -399,7 +399,7 @@ def _cmd_train(args) -> int:
           f"{out}/controllers ({result.wall_time_s:.1f} s)")
     lo_hi = ci99["capture_fraction"]
     print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
-          + (f" (99% CI {lo_hi[0]:.3f}..{lo_hi[1]:.3f})" if lo_hi else "")
+          + (f" (99% Wilson interval {lo_hi[0]:.3f}..{lo_hi[1]:.3f} over the learner-start pairs)" if lo_hi else "")
           + f", final distance to the true fixed point {_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
           + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
     return 0
@@ -492,7 +492,7 @@ def _cmd_evaluate(args) -> int:
     keys = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point", "final_distance_to_estimate",
             "steady_abs_u", "paper_start_distance_to_true_fixed_point", "paper_start_distance_to_estimate",
             "paper_start_final_abs_u")
-    mean, ci99, count = aggregate(rows, keys)
+    mean, ci99, count = aggregate(rows, keys, trials=args.starts)
     data = {"dir": str(folder), "starts": args.starts, "seed": args.seed, "steps": steps,
             "fixed_point": summary.get("fixed_point"), "learners": rows, "mean": mean, "ci99": ci99,
             "n_finite": count}

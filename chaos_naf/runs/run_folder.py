@@ -64,7 +64,7 @@ from .. import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
 from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, write_text_atomically
-from .outcomes import mean_confidence_interval
+from .outcomes import mean_confidence_interval, share_confidence_interval
 
 __all__ = ["RunFolderError", "FINAL_METRICS", "check_out_dir", "write_run", "RunWriter", "read_summary",
            "learner_rows", "aggregate", "SUMMARY_FORMAT", "path_inside", "load_controllers",
@@ -103,11 +103,37 @@ def mean_and_interval(values) -> tuple[float, list | None, int]:
     return float(mean), (None if n < 2 else [float(low), float(high)]), n
 
 
-def aggregate(rows: list[dict], keys) -> tuple[dict, dict, dict]:
-    """Mean, 99 % t-interval and count of finite values of each of ``keys`` over ``rows``."""
+def share_and_interval(shares, trials: int) -> tuple[float, list | None, int]:
+    """A proportion over learners: the mean of ``shares`` (each learner's share of its ``trials``
+    starts, such as the capture fraction) and the 99 % Wilson interval of the share of all
+    (learner, start) pairs, which stays inside [0, 1] however few the learners: (mean, [low, high]
+    or None, count of finite shares)."""
+    values = np.asarray([np.nan if v is None else v for v in shares], dtype=float)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return float("nan"), None, 0
+    pairs = np.zeros(finite.size * int(trials), dtype=bool)
+    pairs[:int(np.rint(finite * trials).sum())] = True
+    _, low, high = share_confidence_interval(pairs, 0.99)
+    return float(finite.mean()), [low, high], int(finite.size)
+
+
+#: The metrics of a learner that are shares of its evaluation's starts.
+SHARE_METRICS = ("capture_fraction",)
+
+
+def aggregate(rows: list[dict], keys, trials: int | None = None) -> tuple[dict, dict, dict]:
+    """Mean, 99 % interval and count of finite values of each of ``keys`` over ``rows``: Student's
+    t-interval over the learners, but for a share of ``trials`` starts (:data:`SHARE_METRICS`,
+    when ``trials`` is given) the Wilson interval over the (learner, start) pairs
+    (:func:`share_and_interval`)."""
     mean, ci, count = {}, {}, {}
     for key in keys:
-        mean[key], ci[key], count[key] = mean_and_interval([row.get(key) for row in rows])
+        values = [row.get(key) for row in rows]
+        if trials is not None and key in SHARE_METRICS:
+            mean[key], ci[key], count[key] = share_and_interval(values, trials)
+        else:
+            mean[key], ci[key], count[key] = mean_and_interval(values)
     return mean, ci, count
 
 
@@ -702,7 +728,7 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
         Controller.from_training(result, i).save(folder / name)
         names.append(name)
     rows = learner_rows(result, names)
-    mean, ci99, count = aggregate(rows, FINAL_METRICS)
+    mean, ci99, count = aggregate(rows, FINAL_METRICS, trials=config.final_eval_starts)
     curve = np.asarray(result.history["learning_curve"], dtype=float)
     curve_stats = [mean_and_interval(curve[e]) for e in range(curve.shape[0])]
     estimate = result.task.estimate
