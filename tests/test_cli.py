@@ -62,6 +62,22 @@ def test_estimate_text_and_options(capsys):
     assert "x_hat_f" in out and "region D" in out and "eps=0.05, p=inf" in out
 
 
+@pytest.mark.parametrize("name", ["henon", "logistic"])
+def test_estimate_observes_every_map_of_train(name, capsys):
+    from chaos_naf.ours.systems_registry import SYSTEMS
+
+    assert cli.main(["estimate", "--system", name, "--json"]) == 0
+    data = _strict_json(capsys.readouterr().out)
+    plant = SYSTEMS[name].build()
+    assert data["system"] == name and len(data["fixed_point"]) == plant.state_dim
+    nearest = min(np.abs(np.subtract(data["fixed_point"], point)).max() for point in plant.true_fixed_points())
+    assert nearest < 0.02      # Sec. II's estimate near a true fixed point (the truth only checks it)
+    assert cli.main(["estimate", "--system", name]) == 0
+    out = capsys.readouterr().out
+    assert SYSTEMS[name].label in out and "paper:" not in out
+    assert out.count(" <= ") == 2 * plant.state_dim and "cluster(s)" not in out
+
+
 # ------------------------------------------------------------------------------------------ errors
 @pytest.mark.parametrize("argv, mentions", [
     (["train", "--learners", "-1", "--out", "OUT"], "--learners"),

@@ -133,12 +133,15 @@ def build_parser() -> argparse.ArgumentParser:
                                                "of Eq. (2), cluster them and average the largest cluster (Eq. 3).")
     _add_region_options(estimate, "--seed")
     estimate.add_argument("--json", action="store_true", help="print one JSON object")
+    from ..ours.systems_registry import SYSTEMS, UNITS
+
+    estimate.add_argument("--system", choices=list(SYSTEMS),
+                          help="the map observed, with the book's settings for it, in its own units (default "
+                               "gumowski-mira, the paper's)")
 
     method_lines = "\n".join(f"  {name:<14}{method.description}" for name, method in METHODS.items())
     implied = "\n".join(f"  {name:<14}" + ", ".join(f"{k}={v}" for k, v in values.items())
                         for name, values in METHOD_SETTINGS.items() if values)
-    from ..ours.systems_registry import SYSTEMS, UNITS
-
     system_lines = "\n".join(
         f"  {name:<14}{spec.description}; units {spec.units}"
         + "".join(f"\n  {'':<14}{method}: " + ", ".join(f"{k}={v}" for k, v in extra.items())
@@ -324,12 +327,14 @@ def _train_setup(args):
 
 # ---------------------------------------------------------------------------------------- commands
 def _cmd_estimate(args) -> int:
+    from ..ours import systems_registry as registry
     from ..paper.region import BoxRegion, estimate_fixed_points
-    from ..paper.systems import GumowskiMira
 
-    config = _config_from(args)
+    name = args.system or "gumowski-mira"
+    spec = registry.SYSTEMS[name]
+    config = _config_from(args, base=spec.settings)
     started = time.perf_counter()
-    system = GumowskiMira(b=config.b, eta=config.eta)
+    system = spec.build(config)
     try:
         estimate = estimate_fixed_points(system, n_initial=config.observe_initial, n_steps=config.observe_steps,
                                          eps=config.eps, p=config.p, seed=config.region_seed,
@@ -339,6 +344,7 @@ def _cmd_estimate(args) -> int:
     region = BoxRegion.around(estimate.fixed_point, config.region_half_width)
     wall = time.perf_counter() - started
     data = {
+        "system": name,
         "fixed_point": estimate.fixed_point.tolist(),
         "n_kept": int(len(estimate.samples)),
         "n_observed": int(estimate.n_observed),
@@ -353,14 +359,19 @@ def _cmd_estimate(args) -> int:
     if args.json:
         print(dumps_json(data))
         return 0
-    x, y = data["fixed_point"]
-    print(f"estimated fixed point x_hat_f = [{x:.4f}, {y:.4f}]   (paper: [0.994, 0.001])")
+    def vector(values) -> str:
+        return "[" + ", ".join(f"{v:.4f}" for v in values) + "]"
+
+    paper = "   (paper: [0.994, 0.001])" if name == "gumowski-mira" else ""
+    print(f"{spec.label}: estimated fixed point x_hat_f = {vector(data['fixed_point'])}{paper}")
+    clusters = len(data["clusters"])
     print(f"kept states (Eq. 2, eps={config.eps}, p={data['p']}): {data['n_kept']} of {data['n_observed']} "
-          f"observed updates, {len(data['clusters'])} cluster(s)")
+          f"observed updates, {clusters} {'cluster' if clusters == 1 else 'clusters'}")
     for c, cluster in enumerate(data["clusters"]):
-        print(f"  cluster {c}: {cluster['size']} states, mean [{cluster['mean'][0]:.4f}, {cluster['mean'][1]:.4f}]")
-    low, high = region.low, region.high
-    print(f"region D: {low[0]:.4f} <= x <= {high[0]:.4f}, {low[1]:.4f} <= y <= {high[1]:.4f}")
+        print(f"  cluster {c}: {cluster['size']} states, mean {vector(cluster['mean'])}")
+    coordinates = "xyzw" if len(region.low) <= 4 else [f"x{i}" for i in range(len(region.low))]
+    print("region D: " + ", ".join(f"{low:.4f} <= {c} <= {high:.4f}"
+                                   for c, low, high in zip(coordinates, region.low, region.high)))
     print(f"({wall:.2f} s)")
     return 0
 
