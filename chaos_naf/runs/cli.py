@@ -379,18 +379,6 @@ def _cmd_estimate(args) -> int:
 def _cmd_train(args) -> int:
     out: Path = args.out
     config, build, system_name, recorded_seeds = _train_setup(args)
-    if config.device != "cpu":
-        import torch
-        device = torch.device(config.device)
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise CliError(f"--device {config.device!r}: torch sees no CUDA GPU here; use cpu")
-        if device.type not in ("cuda", "cpu"):
-            raise CliError(f"--device {config.device!r} is not supported; use cpu or cuda")
-        if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-            raise CliError(f"--device {config.device!r}: torch sees {torch.cuda.device_count()} CUDA GPU(s) here "
-                           f"(cuda:0..cuda:{torch.cuda.device_count() - 1})")
-        if device.type == "cpu" and device.index not in (None, 0):
-            raise CliError(f"--device {config.device!r}: the CPU device is cpu (or cpu:0)")
     check_out_dir(out, args.overwrite)
     _check_fits_memory(config, args.learners or len(recorded_seeds or ()) or 1)
     seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
