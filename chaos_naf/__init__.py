@@ -119,6 +119,7 @@ _EXPORTS = {
     "SYSTEMS": "ours.systems_registry",
     # run infrastructure (chaos_naf.runs)
     "cached_train": "runs.cache",
+    "evaluate": "runs.run_evaluation",
 }
 
 __all__ = ["__version__", *_EXPORTS]

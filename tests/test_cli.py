@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import errno
 import os
 import subprocess
 import sys
@@ -195,17 +196,38 @@ def test_existing_output_is_refused_then_overwritten(run_dir, tmp_path, capsys):
     assert os.listdir(tmp_path) == ["run"]
 
 
-def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
+def test_a_failure_while_writing_leaves_nothing_but_the_progress_log(tmp_path, monkeypatch, capsys):
     def broken(self, path):
-        raise OSError("disk full")
+        raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(Controller, "save", broken)
-    with pytest.raises(OSError, match="disk full"):
-        cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--out", str(tmp_path / "run")])
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "elsewhere"))
+    (tmp_path / "elsewhere").mkdir()
+    assert cli.main(["train", *TINY_TRAIN, "-E", "1", "-M", "1", "--out", str(tmp_path / "run")]) == 2
+    line = capsys.readouterr().err.strip()
+    assert "No space left on device" in line and "could not be kept anywhere" in line and "\n" not in line
     # no run folder, no temporary folder and no lock; the progress log of the failed run is kept beside it
-    (kept,) = os.listdir(tmp_path)
-    assert kept.startswith("run.progress-") and kept.endswith(".csv")
+    assert os.listdir(tmp_path / "elsewhere") == []
+    (kept,) = [name for name in os.listdir(tmp_path) if name != "elsewhere"]
+    assert kept.startswith("run.progress-") and kept.endswith(".csv") and kept in line
     assert len((tmp_path / kept).read_text().splitlines()) == 1 + 1     # the header and the one behaviour
+
+
+def test_a_run_that_cannot_be_written_keeps_its_trained_learners(tmp_path, monkeypatch, capsys):
+    import chaos_naf.runs.run_folder as run_folder
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(run_folder.np, "savez", full)     # history.npz: the disk is full
+    assert cli.main(["train", *TINY_TRAIN, "-E", "2", "-M", "1", "--out", str(tmp_path / "run")]) == 2
+    line = capsys.readouterr().err.strip()
+    (kept,) = os.listdir(tmp_path)
+    assert kept.startswith("run.unwritten-") and str(tmp_path / kept) in line and "\n" not in line
+    assert sorted(os.listdir(tmp_path / kept)) == ["controllers", "progress.csv"]
+    controllers = [Controller.load(tmp_path / kept / "controllers" / name)
+                   for name in sorted(os.listdir(tmp_path / kept / "controllers"))]
+    assert [c.metadata["seed"] for c in controllers] == [5, 6]
 
 
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the trainer's progress text on all-NaN rewards

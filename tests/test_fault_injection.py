@@ -5,8 +5,10 @@ one-line errors before any long work).
 Kinds: damaged files (cache entries, controller files, summaries), signals at each stage
 (importing, estimating, training, writing, publishing; Ctrl-C, and SIGTERM as a batch scheduler
 sends it), hostile paths (--out, controller paths of evaluate), links and files beside and inside
-DIR (what --overwrite may replace), runs that meet (the lock), outputs that are closed or full, and
-hostile numbers (Config fields, learner counts, shapes).
+DIR (what --overwrite may replace), runs that meet (the lock), outputs that are closed or full, a
+disk that fills, an evaluation process that dies, a run folder that contradicts itself, cache
+entries that are not regular files, names no filesystem holds, and hostile numbers and sizes
+(Config fields, learner counts, shapes, work that would not end).
 """
 from __future__ import annotations
 
@@ -884,7 +886,7 @@ def test_evaluate_refuses_a_controller_of_another_shape(run_dir, tmp_path, capsy
                         np.zeros(3, np.float32)], 2.0, BoxRegion.around([0.7], 0.05))
     one_d.save(copy / "controllers" / "learner_001.pt")
     assert cli.main(["evaluate", str(copy)]) == 2
-    assert "1 state(s)" in _error_line(capsys)
+    assert "its region" in _error_line(capsys)   # the file's metadata are the truth, and contradict the summary
 
 
 def test_evaluate_refuses_weights_whose_inputs_are_not_finite(run_dir, tmp_path, capsys):
@@ -1090,3 +1092,158 @@ def test_the_environment_takes_numpy_seeds(env):
     first, _ = env.reset(seed=np.int64(3))
     again, _ = env.reset(seed=3)
     np.testing.assert_array_equal(first, again)
+
+
+# ============================================== a run folder that contradicts itself, hostile sizes
+def _edit_controller_metadata(path: Path, change) -> None:
+    """Rewrite the metadata of a controller file (what a user with torch could do)."""
+    controller = Controller.load(path)
+    metadata = json.loads(json.dumps(controller.metadata))
+    change(metadata)
+    Controller(controller.params, controller.mu_scale, controller.region, bias=controller.bias, metadata=metadata,
+               precision=controller.precision).save(path)
+
+
+@pytest.mark.parametrize("change, names", [
+    (lambda s: s["system"]["parameters"].update(b=0.01), "system.parameters.b"),
+    (lambda s: s["system"].update(name="henon"), "system.name"),
+    (lambda s: s["config"].update(eta=-0.7), "config.eta"),
+    (lambda s: s["config"].update(steps_per_behaviour=10 ** 12), "config.steps_per_behaviour"),
+    (lambda s: s["config"].update(init_low=[-1e308, -1e308], init_high=[1e308, 1e308]), "config.init_high"),
+    (lambda s: s.update(fixed_point=[0.0, 0.0]), "fixed_point"),
+    (lambda s: s["learners"][1].update(seed=99), "seed"),
+])
+def test_a_summary_that_contradicts_its_controllers_is_refused_both_ways(change, names, run_dir, tmp_path, capsys,
+                                                                        no_training):
+    copy = _copy_run(run_dir, tmp_path)
+    _write_summary(copy, change)
+    assert cli.main(["evaluate", str(copy)]) == 2
+    line = _error_line(capsys)
+    assert "contradicts" in line or "gives" in line
+    assert names in line
+    assert cli.main(["train", "--config", str(copy), "--quiet", "--out", str(tmp_path / "again")]) == 2
+    assert names in _error_line(capsys)
+    assert not (tmp_path / "again").exists()
+
+
+def test_what_train_writes_its_own_check_accepts(run_dir):
+    from chaos_naf.runs.run_folder import check_consistent, read_summary
+
+    summary = read_summary(run_dir)
+    check_consistent(summary, [(row, Controller.load(run_dir / row["controller"]).metadata)
+                               for row in summary["learners"]], run_dir)
+
+
+@pytest.mark.parametrize("change, evaluate_code", [
+    (lambda c: c.update(steps_per_behaviour=10 ** 12), 2), (lambda c: c.update(start_burn_in=10 ** 13), 2),
+    (lambda c: c.update(eval_grid=10 ** 7), 0), (lambda c: c.update(observe_initial=10 ** 9, observe_steps=10 ** 6), 0),
+])
+def test_hostile_sizes_in_a_consistent_run_folder_are_refused_at_once(change, evaluate_code, run_dir, tmp_path,
+                                                                      capsys, no_training):
+    """Sizes read from a run folder go through the estimates of the flags: train --config refuses
+    them all; evaluate refuses those it would use (steps, burn-in) and needs none of the others."""
+    copy = _copy_run(run_dir, tmp_path)
+    _write_summary(copy, lambda s: change(s["config"]))
+    for name in sorted(os.listdir(copy / "controllers")):
+        _edit_controller_metadata(copy / "controllers" / name, lambda m: change(m["config"]))
+    started = time.perf_counter()
+    assert cli.main(["train", "--config", str(copy), "--quiet", "--out", str(tmp_path / "again")]) == 2
+    line = _error_line(capsys)
+    assert "memory" in line or "allowed" in line
+    assert cli.main(["evaluate", str(copy)]) == evaluate_code
+    if evaluate_code == 2:
+        assert "allowed" in _error_line(capsys)
+    assert time.perf_counter() - started < 30
+    assert not (tmp_path / "again").exists()
+
+
+@pytest.mark.parametrize("argv, mentions", [
+    (["--steps", str(10 ** 13)], "allowed"), (["--starts", "100000", "--steps", str(10 ** 9)], "allowed"),
+])
+def test_evaluate_refuses_work_that_would_not_end(argv, mentions, run_dir, capsys):
+    started = time.perf_counter()
+    assert cli.main(["evaluate", str(run_dir), *argv]) == 2
+    assert mentions in _error_line(capsys)
+    assert time.perf_counter() - started < 20
+
+
+@pytest.mark.parametrize("argv, mentions", [
+    (["-M", str(10 ** 5), "--steps-per-behaviour", str(10 ** 8)], "allowed"),
+    (["--half-width", "1e39"], "region_half_width"),
+    (["-M", str(10 ** 7), "--steps-per-behaviour", str(10 ** 6)], "allowed"),
+])
+def test_train_refuses_work_or_a_region_it_could_not_finish_or_read(argv, mentions, tmp_path, capsys, no_training):
+    assert cli.main(["train", *TINY_TRAIN, *argv, "--out", str(tmp_path / "run")]) == 2
+    assert mentions in _error_line(capsys)
+    assert os.listdir(tmp_path) == []
+
+
+def test_config_takes_fractions_and_refuses_a_box_too_wide_to_draw_from():
+    from fractions import Fraction
+
+    assert Config(eps=Fraction(1, 50)) == Config(eps=0.02)
+    assert Config(eps=Fraction(1, 50)).fingerprint() == Config(eps=0.02).fingerprint()
+    with pytest.raises(ConfigError, match="finite width"):
+        Config(init_low=(-1e308, -1e308), init_high=(1e308, 1e308))
+    with pytest.raises(ConfigError, match="region_half_width"):
+        Config(region_half_width=1e39)
+
+
+@pytest.mark.parametrize("name", ["a" * 300, "bad\udcff"])
+@pytest.mark.parametrize("command", ["train", "evaluate", "config"])
+def test_names_no_filesystem_holds_or_no_output_can_show_are_one_line(name, command, tmp_path, capsys, no_training):
+    argv = {"train": ["train", *TINY_TRAIN, "--out", str(tmp_path / name)],
+            "evaluate": ["evaluate", str(tmp_path / name)],
+            "config": ["train", "--config", str(tmp_path / name), "--out", str(tmp_path / "run")]}[command]
+    assert cli.main(argv) == 2
+    line = _error_line(capsys)
+    assert "UTF-8" in line or "255 bytes" in line
+    assert os.listdir(tmp_path) == []
+
+
+def test_free_space_is_checked_against_the_runs_size_before_training(tmp_path, monkeypatch, capsys, no_training):
+    import chaos_naf.runs.run_folder as run_folder
+
+    monkeypatch.setattr(run_folder.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 ** 9, 10 ** 9, 1000))
+    assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 2
+    assert "MiB free" in _error_line(capsys)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("make", [os.mkfifo, os.mkdir, lambda p: os.symlink("/dev/zero", p)])
+def test_a_cache_entry_that_is_not_a_regular_file_is_computed_again_without_waiting(make, tiny_config, tmp_path):
+    path = tmp_path / f"train-{cache_key(tiny_config, [0])}.npz"
+    make(path)
+    started = time.perf_counter()
+    with pytest.warns(CacheWarning, match="not a regular file"):
+        result = cached_train(tiny_config, [0], tmp_path, progress=False)
+    assert time.perf_counter() - started < 60
+    assert np.isfinite(np.asarray(result.final["capture_fraction"])).all()
+
+
+@pytest.mark.parametrize("when, signum", [(0, signal.SIGKILL), (1, signal.SIGTERM), (2, signal.SIGKILL)])
+def test_an_evaluation_helper_that_dies_costs_nothing_but_time(when, signum, tiny_config, tiny_task):
+    """The reference engine's evaluation process killed (or stopped) after behaviour ``when``: the
+    training process computes what it owed, with the numbers of a training in one process."""
+    from chaos_naf.ours.methods import train
+    from chaos_naf.runs.parallel import EvaluationProcess
+
+    config = tiny_config.replace(engine="reference", behaviours=3)
+    made = []
+
+    class Watched(EvaluationProcess):
+        def __init__(self, learners):
+            super().__init__(learners)
+            made.append(self)
+
+    def kill(end):
+        if end.index == when:
+            os.kill(made[0]._pid, signum)
+
+    alone = train(config, [0, 1, 2], task=tiny_task, progress=False)
+    beside = train(config, [0, 1, 2], task=tiny_task, progress=False, hooks=[kill], evaluations=Watched)
+    assert made[0]._alone
+    for key in alone.final:
+        np.testing.assert_array_equal(np.asarray(alone.final[key]), np.asarray(beside.final[key]))
+    for key in alone.history:
+        np.testing.assert_array_equal(np.asarray(alone.history[key]), np.asarray(beside.history[key]))

@@ -1,4 +1,4 @@
-"""The SB3 adapter of chapter 11 (:mod:`chaos_naf.ours.sb3`): SB3's own actors, seen as the package
+"""The SB3 adapter of chapter 12 (:mod:`chaos_naf.ours.sb3`): SB3's own actors, seen as the package
 sees a NAF's policy (a few seconds; no training)."""
 from __future__ import annotations
 
@@ -119,7 +119,7 @@ def test_evaluations_are_cached_by_what_determines_them(model_and_actors, tiny_t
 @pytest.mark.parametrize("kind", ["sb3", "naf"])
 def test_probes_in_pieces_are_the_probe_of_the_whole(kind, model_and_actors, tiny_task, tiny_config, tmp_path,
                                                      monkeypatch):
-    """Chapter 11 probes a network in pieces of learners, cached and computed on every core: the
+    """Chapter 12 probes a network in pieces of learners, cached and computed on every core: the
     numbers are bitwise those of one probe of the whole network, and a second call reads them."""
     from chaos_naf.paper.network import NAFEnsemble
     from chaos_naf.runs import evaluations

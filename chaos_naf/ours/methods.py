@@ -182,6 +182,6 @@ def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=Non
     if task is not None and not isinstance(task, Task):
         raise ValueError(f"task must be a chaos_naf.paper.task.Task (from make_task); got {type(task).__name__}")
     dims = (task.system.state_dim, task.system.input_dim) if task is not None else (2, 1)
-    config.check_memory(len(seeds), *dims, name="len(seeds)")       # before anything is allocated
+    config.check_fits(len(seeds), *dims, name="len(seeds)")       # before anything is allocated
     return METHODS[config.method].run(config, seeds, task=task, progress=progress, initial_params=initial_params,
                                       hooks=hooks, evaluations=evaluations or Evaluations)

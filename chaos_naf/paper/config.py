@@ -5,6 +5,7 @@ import dataclasses
 import functools
 import inspect
 import json
+import numbers
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -13,10 +14,17 @@ import numpy as np
 
 from .validation import check_integer, check_number, resolve_device
 
-__all__ = ["AlgorithmConfig", "ConfigError", "ENGINES", "checked_init", "physical_memory_bytes"]
+__all__ = ["AlgorithmConfig", "ConfigError", "ENGINES", "MAX_HALF_WIDTH", "MAX_WORK", "check_work", "checked_init", "physical_memory_bytes"]
 
 #: What may compute Algorithm 1 (``AlgorithmConfig.engine``).
 ENGINES = ("compiled", "reference")
+
+#: The most elementary steps (a map step with a forward pass, or a minibatch row of an update)
+#: one training or evaluation may take: four decades above the paper's protocol of 100 learners.
+MAX_WORK = 10 ** 13
+
+#: The largest half-width of D: its corners reach the learner's float32 network.
+MAX_HALF_WIDTH = 1e30
 
 
 class ConfigError(ValueError, TypeError):
@@ -50,16 +58,28 @@ def checked_init(cls):
 
 
 def _plain(value):
-    """numpy scalars as the Python numbers and strings they hold (numpy booleans stay, to be refused)."""
-    if isinstance(value, np.bool_):
+    """numpy scalars and other real numbers (``Fraction``) as the Python numbers they hold, numpy
+    strings as ``str``; booleans stay, to be refused."""
+    if isinstance(value, (bool, np.bool_)):
         return value
-    if isinstance(value, np.integer):
+    if isinstance(value, (np.integer, numbers.Integral)) and type(value) is not int:
         return int(value)
-    if isinstance(value, np.floating):
+    if isinstance(value, (np.floating, numbers.Real)) and type(value) not in (int, float):
         return float(value)
     if isinstance(value, np.str_):
         return str(value)
     return value
+
+
+def check_work(parts: dict, what: str) -> None:
+    """A :class:`ConfigError` of one line when the steps of ``parts`` (name -> count) add up to more
+    than :data:`MAX_WORK`; ``what`` names the work (``"--learners 4: training"``)."""
+    total = sum(int(v) for v in parts.values())
+    if total > MAX_WORK:
+        largest = max(parts, key=parts.get)
+        raise ConfigError(f"{what} takes about {total:.3g} steps ({largest} {parts[largest]:.3g}), more than the "
+                          f"{MAX_WORK:.0e} allowed (at 1e8 steps a second, more than {MAX_WORK / 1e8 / 3600:.0f} "
+                          f"hours); make the settings smaller")
 
 
 def physical_memory_bytes() -> int | None:
@@ -216,8 +236,9 @@ class AlgorithmConfig:
             check(check_integer, name, getattr(self, name), 1)
         check(check_integer, "start_burn_in", self.start_burn_in, 0)
         check(check_integer, "region_seed", self.region_seed, 0)
-        for name in ("eps", "region_half_width", "m1", "m2", "q", "learning_rate", "mu_scale"):
+        for name in ("eps", "m1", "m2", "q", "learning_rate", "mu_scale"):
             check(check_number, name, getattr(self, name), low=0, low_open=True)
+        check(check_number, "region_half_width", self.region_half_width, low=0, high=MAX_HALF_WIDTH, low_open=True)
         for name in ("beta", "ou_theta"):
             check(check_number, name, getattr(self, name), low=0, high=1, low_open=True)
         check(check_number, "gamma", self.gamma, low=0, high=1, high_open=True)
@@ -234,11 +255,13 @@ class AlgorithmConfig:
             type(v) in (int, float) for v in corner) for corner in (self.init_low, self.init_high))
         if box_ok:
             low, high = np.asarray(self.init_low, dtype=float), np.asarray(self.init_high, dtype=float)
-            box_ok = (low.shape == high.shape and np.all(np.isfinite(low)) and np.all(np.isfinite(high))
-                      and not np.any(low > high))
+            with np.errstate(over="ignore"):
+                box_ok = (low.shape == high.shape and np.all(np.isfinite(low)) and np.all(np.isfinite(high))
+                          and not np.any(low > high) and np.all(np.isfinite(high - low)))
         if not box_ok:
             problems.append(f"init_low and init_high must be finite corners of a box of the same length with "
-                            f"init_low <= init_high; got {self.init_low!r} and {self.init_high!r}")
+                            f"init_low <= init_high and a finite width init_high - init_low; got "
+                            f"{self.init_low!r} and {self.init_high!r}")
         if self.td_target_clip is not None:
             check(check_number, "td_target_clip", self.td_target_clip)
         if not isinstance(self.engine, str) or self.engine not in ENGINES:
@@ -273,19 +296,32 @@ class AlgorithmConfig:
             "region estimation": self.observe_initial * n * 8 * 2,
         }
 
-    def check_memory(self, n_learners: int, state_dim: int = 2, input_dim: int = 1, *,
-                     available: int | None = None, name: str = "n_learners") -> None:
+    def work_estimate(self, n_learners: int, state_dim: int = 2) -> dict:
+        """Elementary steps of a training run of ``n_learners`` learners, by part: a step of the
+        map with one forward pass of a network, or one minibatch row of an update. A lower bound of
+        the time it takes (see :data:`MAX_WORK`)."""
+        E, K, M = n_learners, self.steps_per_behaviour, self.behaviours
+        episode = self.start_burn_in + K
+        return {
+            "behaviours": E * M * episode,
+            "updates": E * M * -(-K // self.update_interval) * self.updates_per_round * self.batch_size,
+            "greedy evaluation": E * (M * self.eval_starts + self.final_eval_starts) * episode,
+            "value extremes": E * (M + 1) * self.eval_grid ** state_dim,
+            "region estimation": self.observe_initial * self.observe_steps,
+        }
+
+    def check_fits(self, n_learners: int, state_dim: int = 2, input_dim: int = 1, *,
+                   available: int | None = None, name: str = "n_learners") -> None:
         """A :class:`ConfigError` when a run of ``n_learners`` learners would need more memory than
-        this machine has (``available`` bytes; default: its physical memory), before anything is
-        allocated. ``name`` is how the message names the learner count (``--learners`` on the
-        command line)."""
+        this machine has (``available`` bytes; default: its physical memory), or more than
+        :data:`MAX_WORK` steps (:meth:`work_estimate`), before anything is allocated. ``name`` is
+        how the message names the learner count (``--learners`` on the command line)."""
         n_learners = check_integer(name, n_learners, 1)
         available = physical_memory_bytes() if available is None else available
-        if available is None:
-            return
         parts = self.memory_estimate(n_learners, state_dim, input_dim)
         total = sum(parts.values())
-        if total <= available:
+        if available is None or total <= available:
+            check_work(self.work_estimate(n_learners, state_dim), f"{name} {n_learners}: training")
             return
         fixed = self.memory_estimate(1, state_dim, input_dim)["region estimation"]
         per_learner = max((total - parts["region estimation"]) / n_learners, 1)

@@ -17,12 +17,14 @@ import os
 import re
 import secrets
 import socket
+import stat
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 __all__ = ["write_atomically", "write_text_atomically", "write_npz_atomically", "to_jsonable", "dumps_json",
+           "read_regular_file", "read_npz_entry",
            "usual_mode", "owner_tag", "OWNER_TAG", "owner_is_gone", "remove_stale_temporaries_of", "host_name"]
 
 #: The pattern of :func:`owner_tag`: ``HOST-PID-RANDOM``.
@@ -137,3 +139,38 @@ def to_jsonable(value):
 def dumps_json(data, **kwargs) -> str:
     """Strict JSON text of ``data`` (see :func:`to_jsonable`)."""
     return json.dumps(to_jsonable(data), allow_nan=False, **kwargs)
+
+
+def read_regular_file(path, limit: int) -> bytes | None:
+    """The bytes of ``path`` when it is a regular file (not a link, a folder, a pipe or a device)
+    of at most ``limit`` bytes; None otherwise (a device is never opened, a pipe never waited on).
+    Every reader of a file the program expects to be its own goes through this."""
+    try:
+        if not stat.S_ISREG(os.lstat(path).st_mode):
+            return None
+        handle = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError:
+        return None
+    try:
+        info = os.fstat(handle)
+        if not stat.S_ISREG(info.st_mode) or info.st_size > limit:
+            return None
+        with os.fdopen(handle, "rb", closefd=False) as stream:
+            return stream.read(limit + 1)
+    except OSError:
+        return None
+    finally:
+        os.close(handle)
+
+
+def read_npz_entry(path, limit: int = 2 ** 33):
+    """The arrays of the ``.npz`` archive ``path`` as a dict, read through
+    :func:`read_regular_file`; None when it is not a regular file of at most ``limit`` bytes.
+    A damaged archive raises what numpy raises."""
+    import io
+
+    data = read_regular_file(path, limit)
+    if data is None:
+        return None
+    with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+        return {name: archive[name] for name in archive.files}

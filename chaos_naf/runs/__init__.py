@@ -12,8 +12,9 @@ module                 what
 ``ablation``           ablations of the bias-removal method
 ``outcomes``           the criteria (captures, precise) and intervals (t, Wilson)
 ``run_folder``         the folder ``chaos-naf train`` writes and ``evaluate`` reads
+``run_evaluation``     a run folder read back: its evaluation and its figures
 ``plotting``           the book's figure helpers
 ``cli``                the ``chaos-naf`` command line
-``sb3_runs``           chapter 11's SB3 learners, cached, and its comparison table
+``sb3_runs``           chapter 12's SB3 learners, cached, and its comparison table
 =====================  ================================================================
 """

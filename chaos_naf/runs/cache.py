@@ -46,7 +46,7 @@ from .. import __version__
 from ..ours.methods import Config
 from ..ours.relearning import RelearningStage, relearn_arrays, relearning_plan, stages_from_arrays
 from ..paper.algorithm import TrainingResult
-from ..paper.files import remove_stale_temporaries_of, write_npz_atomically
+from ..paper.files import read_npz_entry, remove_stale_temporaries_of, write_npz_atomically
 from ..paper.region import BoxRegion
 from ..paper.systems import ControlledMap
 from ..paper.task import make_task
@@ -338,7 +338,7 @@ def _check_training_arguments(config, seeds, system, progress) -> list[int]:
     if len(config.init_low) != state_dim:
         raise ValueError(f"init_low and init_high must have one entry per state ({state_dim}); got "
                          f"{config.init_low!r} and {config.init_high!r}")
-    config.check_memory(len(seeds), state_dim, input_dim, name="len(seeds)")
+    config.check_fits(len(seeds), state_dim, input_dim, name="len(seeds)")
     return seeds
 
 
@@ -433,7 +433,16 @@ def _save(result: TrainingResult, path: Path, key: str) -> None:
     meta = json.loads(str(arrays.pop("meta")))
     meta.update(format=ENTRY_FORMAT, key=key, arrays=_manifest(arrays))
     arrays["meta"] = np.array(json.dumps(meta))
-    write_npz_atomically(arrays, path)
+    store_entry(arrays, path)
+
+
+def store_entry(arrays: dict, path: Path) -> None:
+    """Write a cache entry atomically; where that fails (the disk is full, the entry's name is
+    held by a folder), say so in one warning and go on: the result is returned uncached."""
+    try:
+        write_npz_atomically(arrays, path)
+    except OSError as error:
+        _warn(f"cache: cannot store the entry {str(path)!r} ({error.strerror or error}); the result is not cached")
 
 
 class _Damaged(ValueError):
@@ -452,12 +461,9 @@ def _checked_region(data, dim: int) -> BoxRegion:
 
 def _read_entry(path: Path, key: str) -> tuple[dict, dict]:
     """The meta data and the arrays of an entry, checked against its manifest and ``key``."""
-    with open(path, "rb") as stream:
-        data = np.load(stream, allow_pickle=False)
-        if not hasattr(data, "files"):
-            raise _Damaged("not an .npz archive")
-        with data:
-            arrays = {name: data[name] for name in data.files}
+    arrays = read_npz_entry(path)
+    if arrays is None:
+        raise _Damaged("not a regular file of at most 8 GiB (a folder, a link, a pipe or a device)")
     if "meta" not in arrays:
         raise _Damaged("no meta record")
     meta = json.loads(str(arrays.pop("meta")))
@@ -516,7 +522,7 @@ def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviou
     if path is not None:
         stored = dict(arrays)
         stored["meta"] = np.array(json.dumps({"format": ENTRY_FORMAT, "key": key, "arrays": _manifest(arrays)}))
-        write_npz_atomically(stored, path)
+        store_entry(stored, path)
     return stages_from_arrays(arrays, plan.config.mu_scale)
 
 

@@ -5,13 +5,17 @@ Subcommands:
 * ``estimate``  — Sec. II: estimate x_hat_f from uncontrolled data and print the region D.
 * ``train``     — Algorithm 1 for E learners; writes history.npz, controllers/ and summary.json.
 * ``evaluate``  — load the controllers of a training folder and run them greedily.
+* ``plot``      — draw a training folder's figures (learning curve, time response, input over D', capture map).
 
-A bad flag or value exits with status 2 and one line ``chaos-naf: error: ...`` on stderr.
+A bad flag or value exits with status 2 and one line ``chaos-naf: error: ...`` on stderr. Results go
+to stdout; diagnostics go through the ``chaos_naf`` logger to stderr as ``chaos-naf: ...`` lines:
+notes (INFO) by default, also details (DEBUG) with ``-v``, warnings and errors only with ``-q``.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import os
 import sys
@@ -25,12 +29,15 @@ import numpy as np
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.config import ENGINES
 from ..paper.files import dumps_json
-from .run_folder import (RunFolderError, RunWriter, aggregate, check_evaluation_fits, check_out_dir,
-                         load_controllers, read_summary)
+from .run_folder import (RunFolderError, RunWriter, check_free_space, check_out_dir, check_path_text,
+                         load_controllers, path_inside, read_summary, run_size_estimate)
 
 __all__ = ["main", "build_parser"]
 
 PROG = "chaos-naf"
+
+#: The package's diagnostics (the engine's notes, the command's warnings and details).
+LOGGER = logging.getLogger("chaos_naf")
 
 
 _UNSET = object()  # a flag that was not given
@@ -106,6 +113,24 @@ def _norm(text: str):
     return table[text.strip().lower()]
 
 
+_FORMATS = ("png", "pdf", "svg")
+
+
+def _formats(text: str) -> tuple[str, ...]:
+    names = [part.strip().lower().lstrip(".") for part in text.split(",") if part.strip()]
+    bad = [name for name in names if name not in _FORMATS]
+    if not names or bad:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {', '.join(_FORMATS)}; got {text!r}")
+    return tuple(dict.fromkeys(names))
+
+
+def _grid(text: str) -> int:
+    value = _integer(text, 2)
+    if value > 1000:
+        raise argparse.ArgumentTypeError(f"expected an integer from 2 to 1000; got {text!r}")
+    return value
+
+
 # ------------------------------------------------------------------------------------------ parser
 def _add_region_options(parser: argparse.ArgumentParser, seed_flag: str) -> None:
     group = parser.add_argument_group("region estimation (Sec. II)")
@@ -121,14 +146,32 @@ def _add_region_options(parser: argparse.ArgumentParser, seed_flag: str) -> None
                        help=f"half-width of the box D, infinity norm (default {Config.region_half_width})")
 
 
+def _verbosity_options(quiet_help: str) -> argparse.ArgumentParser:
+    """``-v/--verbose`` and ``-q/--quiet``, for the main parser and every command (given before or
+    after the command's name; a flag not given leaves no attribute, so neither place overrides the
+    other)."""
+    options = argparse.ArgumentParser(add_help=False)
+    group = options.add_argument_group("diagnostics")
+    group.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                       help="also the details of what is done (the chaos_naf logger's DEBUG) on stderr")
+    group.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help=quiet_help)
+    return options
+
+
+_QUIET = "warnings and errors only on stderr (no notes)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Model-free control of chaos with continuous deep Q-learning "
-                                            "(Ikemoto & Ushio): region estimation, training, evaluation.")
+                                            "(Ikemoto & Ushio): region estimation, training, evaluation, plots.",
+                     parents=[_verbosity_options(_QUIET)])
     from .. import __version__
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
+    verbosity = _verbosity_options(_QUIET)
 
     estimate = commands.add_parser("estimate", help="estimate the fixed point and the region D (Sec. II)",
+                                   parents=[verbosity],
                                    description="Observe the uncontrolled map, keep the near-stationary states "
                                                "of Eq. (2), cluster them and average the largest cluster (Eq. 3).")
     _add_region_options(estimate, "--seed")
@@ -149,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
         for name, spec in SYSTEMS.items())
     train = commands.add_parser(
         "train", help="train E learners with Algorithm 1 and write their controllers",
+        parents=[_verbosity_options("no progress bar (drawn only where stderr is a terminal) and no notes; "
+                                    "warnings and errors only")],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train E independent learners (seeds S..S+E-1) with Algorithm 1 and write DIR/history.npz, "
                     "DIR/controllers/learner_XXX.pt, DIR/progress.csv and DIR/summary.json. The run is made in "
@@ -178,8 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the units the learner sees the plant in (default: the system's, see below)")
     train.add_argument("--config", type=Path, metavar="SUMMARY",
                        help="repeat the run recorded in SUMMARY (a summary.json, or its folder)")
-    train.add_argument("--quiet", action="store_true",
-                       help="no progress bar (drawn only where stderr is a terminal) and no notes")
+    train.add_argument("--tensorboard", type=Path, metavar="LOGDIR",
+                       help="also write the progress log's records (one scalar per record, learner and "
+                            "behaviour) as TensorBoard events in LOGDIR (made if missing; needs the "
+                            "tensorboard package: pip install tensorboard); view with tensorboard --logdir "
+                            "LOGDIR")
     learning = train.add_argument_group("learning (Sec. IV; defaults are the paper's)")
     learning.add_argument("--sigma", dest="ou_sigma", type=_nonnegative, metavar="SIGMA",
                           help=f"OU noise scale sigma (default {Config.ou_sigma})")
@@ -212,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_region_options(train, "--region-seed")
 
     evaluate = commands.add_parser("evaluate", help="run the controllers of a training folder greedily",
+                                   parents=[verbosity],
                                    description="Load every controller listed in DIR/summary.json and run it "
                                                "greedily from x0 = [0.2, 1.8] (Fig. 7) and from N random starts "
                                                "on the attractor.")
@@ -220,6 +269,31 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=_nonnegative_int, default=12345, help="seed of the starts (default 12345)")
     evaluate.add_argument("--steps", type=_positive_int, help="steps per behaviour (default: the training K)")
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    plot = commands.add_parser(
+        "plot", help="draw the figures of a training folder (PNG and PDF)", parents=[verbosity],
+        description="Draw the figures of DIR with the book's plotting functions and print their paths: "
+                    "learning_curve (the mean learning curve of summary.json with its 99% interval, Fig. 6), "
+                    "time_response (learner I from x0 = [0.2, 1.8], Fig. 7, or the system's reference "
+                    "start; a start on the attractor drawn with --seed where the system has none), "
+                    "control_map (its input over D', Fig. 8) and capture_map (the starts of a grid over D "
+                    "by where they end after the steps). DIR itself is only read.")
+    plot.add_argument("dir", type=Path, metavar="DIR", help="a folder written by 'chaos-naf train'")
+    plot.add_argument("--out", type=Path, metavar="FOLDER",
+                      help="where the figures go (default ./NAME-figures in the current folder, NAME being "
+                           "DIR's name; made if missing; not inside DIR)")
+    plot.add_argument("--format", dest="formats", type=_formats, default=("png", "pdf"), metavar="FORMATS",
+                      help=f"comma-separated file formats among {','.join(_FORMATS)} (default png,pdf)")
+    plot.add_argument("--overwrite", action="store_true",
+                      help="replace figure files of these names that exist (else they are refused)")
+    plot.add_argument("--learner", type=_nonnegative_int, default=0, metavar="I",
+                      help="the controller row drawn in the time response and the maps (default 0)")
+    plot.add_argument("--steps", type=_positive_int, help="closed-loop steps (default: the training K)")
+    plot.add_argument("--grid", type=_grid, default=41, metavar="P",
+                      help="starts per axis of the capture map's grid over D (default 41)")
+    plot.add_argument("--seed", type=_nonnegative_int, default=12345,
+                      help="seed of the time response's start where the system has no reference start "
+                           "(default 12345)")
     return parser
 
 
@@ -252,6 +326,7 @@ def _config_from(args, base: dict | None = None, recorded: dict | None = None, *
 def _recorded_run(path: Path) -> dict:
     """The summary.json that ``train --config`` repeats (a summary file or its run folder), checked
     for what a repeat needs: config, seeds, system."""
+    check_path_text(os.fspath(path), "--config")
     folder = path
     if path.is_file():
         if path.name != "summary.json":
@@ -266,6 +341,11 @@ def _recorded_run(path: Path) -> dict:
         raise CliError(f"--config {where!r} records no list of seeds")
     if not isinstance(system, dict) or "name" not in system:
         raise CliError(f"--config {where!r} records no system")
+    # the controller files that are there must agree with the summary (a summary copied alone may be repeated)
+    present = [row for row in summary["learners"]
+               if os.path.lexists(path_inside(folder, row["controller"], "controller path"))]
+    if present:
+        load_controllers(folder, {**summary, "learners": present})
     return summary
 
 
@@ -376,12 +456,30 @@ def _cmd_estimate(args) -> int:
     return 0
 
 
+def _tensorboard_checked(logdir: Path | None) -> None:
+    """Refuse ``--tensorboard LOGDIR`` before any work: the tensorboard package missing, or a
+    LOGDIR that is not a folder and cannot be one."""
+    if logdir is None:
+        return
+    check_path_text(os.fspath(logdir), "--tensorboard")
+    from .progress_log import tensorboard_missing
+
+    missing = tensorboard_missing()
+    if missing is not None:
+        raise CliError(f"--tensorboard needs the tensorboard package ({missing}): pip install tensorboard "
+                       "(or the extra: pip install chaos_naf[tensorboard])")
+    if os.path.lexists(logdir) and not logdir.is_dir():
+        raise CliError(f"--tensorboard {str(logdir)!r} exists and is not a folder")
+
+
 def _cmd_train(args) -> int:
     out: Path = args.out
+    _tensorboard_checked(args.tensorboard)
     config, build, system_name, recorded_seeds = _train_setup(args)
     check_out_dir(out, args.overwrite)
-    _check_fits_memory(config, args.learners or len(recorded_seeds or ()) or 1)
+    _check_fits(config, args.learners or len(recorded_seeds or ()) or 1)
     seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
+    check_free_space(out, run_size_estimate(config, len(seeds)))
     run = RunWriter(out, overwrite=args.overwrite)
     try:
         with run:    # the lock beside DIR, then the temporary folder the run is made in
@@ -391,7 +489,7 @@ def _cmd_train(args) -> int:
             error.kept_progress_log = run.kept
         raise
     if "progress.csv" not in summary["files"]:
-        print(f"{PROG}: warning: the progress log was removed while the run trained", file=sys.stderr)
+        LOGGER.warning("the progress log was removed while the run trained")
     mean, ci99 = summary["mean"], summary["ci99"]
     written = ["summary.json", "history.npz"] + (["progress.csv"] if "progress.csv" in summary["files"] else [])
     print(f"wrote {', '.join(f'{out}/{name}' for name in written)} and {len(seeds)} controller(s) in "
@@ -409,92 +507,40 @@ def _train_into(run: RunWriter, args, build, seeds: list[int], system_name: str)
     the run: ``(result, summary)``."""
     from ..ours.methods import train
     from .parallel import evaluations_on_cores
-    from .progress_log import CsvProgressLog
+    from .progress_log import CsvProgressLog, TensorBoardLog
 
     config, task = build()
-    if not args.quiet:       # the engine's notes (compiling once; a plant on the reference engine), one line each
-        _log_to_stderr()
+    LOGGER.debug("config: %s", dumps_json(config.to_dict()))
     progress_path = run.folder / "progress.csv"
     try:
         log = CsvProgressLog(progress_path, seeds)
     except OSError as error:
         raise CliError(f"cannot write the progress log {str(progress_path)!r}: {error}") from None
+    hooks = [log]
+    if args.tensorboard is not None:
+        try:
+            hooks.append(TensorBoardLog(args.tensorboard, seeds))
+        except OSError as error:
+            raise CliError(f"--tensorboard {str(args.tensorboard)!r}: cannot write there ({error})") from None
+        LOGGER.info("TensorBoard events in %s (tensorboard --logdir %s)", args.tensorboard, args.tensorboard)
     print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} behaviours; "
           f"progress: {os.path.relpath(progress_path)}", flush=True)
     # the compiled engine on every core; the reference engine's torch on one CPU thread, with the greedy
     # evaluations beside the training on more than one core (the same numbers; the progress log then
     # follows one behind). The bar only where stderr is a terminal.
-    result = train(config, seeds, task=task, progress=not args.quiet and sys.stderr.isatty(), hooks=[log],
-                   evaluations=evaluations_on_cores(config, task.system))
+    try:
+        result = train(config, seeds, task=task, progress=not args.quiet and sys.stderr.isatty(), hooks=hooks,
+                       evaluations=evaluations_on_cores(config, task.system))
+    finally:
+        for hook in hooks[1:]:
+            hook.close()
     return result, run.publish(result)
 
 
-def _evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> dict:
-    """Greedy metrics from the system's reference start (x0 = [0.2, 1.8], Fig. 7) and from
-    ``starts`` (B, n) for one controller, through the package's one closed-loop engine."""
-    from ..paper.evaluation import closed_loop, closed_loop_metrics, true_fixed_points_or_none
-    from ..paper.reward import QuadraticReward
-
-    region = controller.region
-    true_points = true_fixed_points_or_none(system)
-    config = controller.metadata.get("config") or {}
-    reward = QuadraticReward(config.get("m1", Config.m1) * np.eye(system.state_dim),
-                             config.get("m2", Config.m2) * np.eye(system.input_dim), config.get("q", Config.q))
-    loop = closed_loop(system, controller, starts, steps, region=region, reward=reward)
-    metrics = {k: float(v[0]) for k, v in closed_loop_metrics(loop, region, true_points).items()}
-    row = {"capture_fraction": metrics["capture_fraction"], "mean_reward": metrics["mean_reward"],
-           "final_distance_to_estimate": metrics["final_distance_to_estimate"],
-           "final_distance_to_true_fixed_point": metrics.get("final_distance_to_true_fixed_point"),
-           "steady_abs_u": metrics["steady_abs_u"]}
-    if system.reference_start is not None:
-        paper = closed_loop(system, controller, system.reference_start[None, :], steps)
-        final = paper.final_state[0]
-        row["paper_start_final_state"] = final.tolist()
-        row["paper_start_inside"] = bool(region.contains(final))
-        row["paper_start_distance_to_estimate"] = float(np.linalg.norm(final - controller.fixed_point))
-        row["paper_start_distance_to_true_fixed_point"] = (
-            None if true_points is None else float(np.linalg.norm(true_points - final, axis=1).min()))
-        row["paper_start_final_abs_u"] = float(paper.final_abs_u[0])
-    return row
-
-
 def _cmd_evaluate(args) -> int:
-    from ..ours.systems_registry import system_from_record
-    from ..paper.evaluation import random_starts
+    from .run_evaluation import evaluate
 
-    folder: Path = args.dir
-    summary = read_summary(folder)
-    config_data = summary.get("config") or {}
-    try:
-        config = Config.from_dict(config_data) if config_data else Config()
-    except (TypeError, ValueError) as error:
-        raise CliError(f"the config in {str(folder / 'summary.json')!r} is invalid: {error}") from None
-    record = dict(summary.get("system") or {})
-    record.setdefault("name", "gumowski-mira")   # the one map of the first summaries
-    if not record.get("parameters") and record["name"] == "gumowski-mira":
-        record["parameters"] = {"b": config.b, "eta": config.eta}
-    try:
-        system = system_from_record(record)   # the plant it trained on, rescaled if it was
-    except (TypeError, ValueError) as error:
-        raise CliError(f"the system in summary.json is invalid: {error}") from None
-    # every controller file from inside the folder, checked against the system, before any work
-    controllers = load_controllers(folder, summary, system)
-    check_evaluation_fits(args.starts, system)
-    steps = args.steps or config.steps_per_behaviour
-    generator = np.random.default_rng(args.seed)
-    starts = random_starts(system, [generator], args.starts, config.init_low, config.init_high,
-                           config.start_burn_in)[0]
-    rows = []
-    for row, controller in controllers:
-        evaluated = _evaluate_controller(controller, system, starts, steps)
-        rows.append({"seed": row.get("seed"), "controller": row["controller"], **evaluated})
-    keys = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point", "final_distance_to_estimate",
-            "steady_abs_u", "paper_start_distance_to_true_fixed_point", "paper_start_distance_to_estimate",
-            "paper_start_final_abs_u")
-    mean, ci99, count = aggregate(rows, keys, trials=args.starts)
-    data = {"dir": str(folder), "starts": args.starts, "seed": args.seed, "steps": steps,
-            "fixed_point": summary.get("fixed_point"), "learners": rows, "mean": mean, "ci99": ci99,
-            "n_finite": count}
+    data = evaluate(args.dir, starts=args.starts, seed=args.seed, steps=args.steps)
     if args.json:
         print(dumps_json(data))
         return 0
@@ -536,7 +582,70 @@ def _print_table(data: dict) -> None:
           "fixed point / to x_hat_f (over captured starts); |u|: final input")
 
 
-COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate}
+def _figures_folder(args) -> Path:
+    """Where ``plot`` writes: ``--out``, or ``./NAME-figures`` (NAME: DIR's name); refused when it
+    is DIR or lies inside it (a run folder holds only its own files) or is not a folder."""
+    folder = Path(args.dir)
+    if args.out is not None:
+        check_path_text(os.fspath(args.out), "--out")
+        out = args.out
+    else:
+        name = folder.resolve().name or "run"
+        out = Path(f"{name}-figures")
+    real_run, real_out = folder.resolve(), out.resolve()
+    if real_out == real_run or real_run in real_out.parents:
+        raise CliError(f"--out {str(out)!r} lies inside the run folder {str(folder)!r}; a run folder holds only "
+                       "the files its run wrote: choose a folder outside it")
+    if os.path.lexists(out) and not out.is_dir():
+        raise CliError(f"--out {str(out)!r} exists and is not a folder")
+    return out
+
+
+def _cmd_plot(args) -> int:
+    from .run_evaluation import FIGURES, open_run, run_figures
+
+    run = open_run(args.dir)
+    out = _figures_folder(args)
+    targets = [out / f"{name}.{fmt}" for name in FIGURES for fmt in args.formats]
+    existing = [path for path in targets if os.path.lexists(path)]
+    if existing and not args.overwrite:
+        raise CliError(f"{str(existing[0])!r} exists" + (f" (and {len(existing) - 1} more of the figures)"
+                                                          if len(existing) > 1 else "")
+                       + "; give --overwrite to replace the figures, or another --out")
+    for path in existing:
+        if path.is_symlink() or not path.is_file():
+            raise CliError(f"{str(path)!r} is not a regular file; it is not replaced")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..paper.files import write_atomically
+    from .plotting import book_style
+
+    with matplotlib.rc_context():
+        book_style()
+        figures = run_figures(run, learner=args.learner, steps=args.steps, grid=args.grid, seed=args.seed)
+        written = []
+        try:
+            for name, fig in figures.items():
+                for fmt in args.formats:
+                    path = out / f"{name}.{fmt}"
+                    try:
+                        write_atomically(path, lambda stream: fig.savefig(stream, format=fmt))
+                    except OSError as error:
+                        raise CliError(f"cannot write {str(path)!r}: {error.strerror or error}") from None
+                    written.append(path)
+                    LOGGER.debug("wrote %s", path)
+        finally:
+            for fig in figures.values():
+                plt.close(fig)
+    for path in written:
+        print(path)
+    return 0
+
+
+COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
 
 
 class _Terminated(KeyboardInterrupt):
@@ -691,10 +800,11 @@ def _delivered(status: int, stdout: _Output, stderr: _Output) -> int:
     return 1
 
 
-def _check_fits_memory(config: Config, n_learners: int) -> None:
-    """Refuse a learner count whose arrays cannot be allocated, before anything is allocated."""
+def _check_fits(config: Config, n_learners: int) -> None:
+    """Refuse a run whose arrays cannot be allocated or whose steps would not end in reasonable
+    time (:meth:`Config.check_fits`), before anything is allocated."""
     try:
-        config.check_memory(n_learners, name="--learners")
+        config.check_fits(n_learners, name="--learners")
     except ValueError as error:
         raise CliError(str(error)) from None
 
@@ -709,26 +819,46 @@ def _checked_seeds(seeds) -> list[int]:
         raise CliError(f"invalid seeds: {error}") from None
 
 
-def _log_to_stderr() -> None:
-    """The package's notes (the ``chaos_naf`` logger, INFO and up) as ``chaos-naf: ...`` lines on
-    stderr, until :func:`_stop_logging_to_stderr`."""
-    import logging
+class _LineFormatter(logging.Formatter):
+    """``chaos-naf: MESSAGE`` for notes and details, ``chaos-naf: warning: MESSAGE`` (and so on)
+    above; a message of several lines is joined into one."""
 
-    logger = logging.getLogger("chaos_naf")
+    def format(self, record: logging.LogRecord) -> str:
+        message = _one_line(record.getMessage())
+        if record.levelno >= logging.WARNING:
+            return f"{PROG}: {record.levelname.lower()}: {message}"
+        return f"{PROG}: {message}"
+
+
+def _log_to_stderr(level: int = logging.INFO) -> None:
+    """The package's diagnostics (the ``chaos_naf`` logger, ``level`` and up) as one-line
+    ``chaos-naf: ...`` entries on stderr, until :func:`_stop_logging_to_stderr`; the logger's own
+    level and propagation are put back then."""
     _stop_logging_to_stderr()
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    handler.setFormatter(_LineFormatter())
+    handler.setLevel(level)
     handler.chaos_naf_cli = True
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
+    handler.chaos_naf_saved = (LOGGER.level, LOGGER.propagate)
+    LOGGER.addHandler(handler)
+    LOGGER.setLevel(level)
+    LOGGER.propagate = False     # the command's lines once, not again through a handler of the root logger
 
 
 def _stop_logging_to_stderr() -> None:
-    import logging
+    for handler in [h for h in LOGGER.handlers if getattr(h, "chaos_naf_cli", False)]:
+        LOGGER.removeHandler(handler)
+        LOGGER.setLevel(handler.chaos_naf_saved[0])
+        LOGGER.propagate = handler.chaos_naf_saved[1]
 
-    logger = logging.getLogger("chaos_naf")
-    for handler in [h for h in logger.handlers if getattr(h, "chaos_naf_cli", False)]:
-        logger.removeHandler(handler)
+
+def _log_level(args) -> int:
+    """The level of ``-v`` (DEBUG), ``-q`` (WARNING) or neither (INFO); both together are refused."""
+    args.verbose = int(getattr(args, "verbose", 0) or 0)
+    args.quiet = bool(getattr(args, "quiet", False))
+    if args.verbose and args.quiet:
+        raise CliError("argument -q/--quiet: not allowed with argument -v/--verbose")
+    return logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
 
 
 def _one_line(message) -> str:
@@ -769,6 +899,7 @@ def _command(argv: list[str]) -> int:
             args = parser.parse_args(argv)
         except SystemExit as stop:  # --help and --version
             return int(stop.code or 0) if not isinstance(stop.code, str) else 2
+        _log_to_stderr(_log_level(args))
         return COMMANDS[args.command](args)
     except (CliError, RunFolderError) as error:
         print(f"{PROG}: error: {_one_line(error)}{_kept(error)}", file=sys.stderr)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
+import os
 import pickle
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -33,8 +34,8 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 
 from .. import __version__
-from ..paper.files import write_npz_atomically
-from .cache import CACHE_LOG
+from ..paper.files import read_npz_entry
+from .cache import CACHE_LOG, store_entry
 from .provenance import library_versions, source_digest, wing_sources
 
 __all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest",
@@ -111,14 +112,13 @@ def computation(kind: str, key_data: dict, compute: Callable[[], dict], cache_di
 
 def _read(path: Path, required: tuple) -> dict | None:
     """The arrays of an entry, None when it is missing, damaged or lacks a required array."""
-    if not path.exists():
+    if not os.path.lexists(path):
         return None
     try:
-        with np.load(path) as data:
-            arrays = {k: data[k] for k in data.files}
+        arrays = read_npz_entry(path)   # None: not a regular file (a folder, a pipe): computed again
     except Exception:   # noqa: BLE001 - damaged or truncated: computed again
         return None
-    return arrays if all(k in arrays for k in required) else None
+    return arrays if arrays is not None and all(k in arrays for k in required) else None
 
 
 #: The computations a pool's forked workers run (they inherit it; nothing is pickled but the index).
@@ -146,7 +146,7 @@ def compute_all(computations: Sequence[Computation], workers: int = 1) -> list[t
 
     def store(i: int, arrays: dict) -> None:   # at once: an interrupted run keeps what it finished
         found[i] = {k: np.asarray(v) for k, v in arrays.items()}
-        write_npz_atomically(found[i], computations[i].path)
+        store_entry(found[i], computations[i].path)
 
     if len(missing) > 1 and workers > 1:
         _PENDING = [computations[i].compute for i in missing]

@@ -67,18 +67,28 @@ class EvaluationProcess(Evaluations):
     it draws from them in the same order). It runs the same code on the same weights, so it gives
     the numbers of :class:`~chaos_naf.paper.algorithm.Evaluations`. An error in the child is raised
     here, at the next ``submit``, ``collect`` or ``final``; the child exits when this process closes
-    the connection (``close``, or its own end)."""
+    the connection (``close``, or its own end).
+
+    Where the child ends without an answer (killed, or stopped by a signal), this process computes
+    what it owed itself: it keeps every copy of the weights it sent and the streams as they were
+    sent, evaluates them again in order (the ``eval`` streams advance as the child's did) and goes
+    on in this process, with the same numbers."""
 
     def __init__(self, learners: Learners):
         super().__init__(learners)
         self._known = list(learners.streams)     # the streams the child holds
+        self._initial = list(learners.streams)   # ... as it was forked with them
+        self._sent: list = []                    # (index, weights, restarted) of every evaluation sent
         self._waiting: list[int] = []            # submitted, not yet received
+        self._alone = False                      # the child ended: everything is computed here
         parent, child = multiprocessing.Pipe()
         pid = os.fork()
         if pid == 0:                                                     # the child
             parent.close()
             code = 1
             try:
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)   # stopped: this process ends, the parent goes on
+                signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the parent's to handle
                 _serve(learners, child)
                 code = 0
             finally:
@@ -92,13 +102,18 @@ class EvaluationProcess(Evaluations):
                      if stream is not known}
         self._known = list(learners.streams)
         weights = [p.detach().cpu().numpy().copy() for p in learners.network.params]
-        self._connection.send((kind, index, weights, restarted))
+        if kind == "evaluate":
+            self._sent.append((index, weights, restarted))
+        try:
+            self._connection.send((kind, index, weights, restarted))
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise _ChildEnded from None
 
     def _answer(self) -> tuple[str, int, object]:
         try:
             status, index, payload = self._connection.recv()
-        except EOFError:
-            raise RuntimeError("the evaluation process ended without an answer") from None
+        except (EOFError, ConnectionResetError):
+            raise _ChildEnded from None
         if status == "error":
             self._waiting.clear()      # the child has stopped
             raise payload
@@ -109,45 +124,109 @@ class EvaluationProcess(Evaluations):
         self._waiting.remove(index)
         return index, payload
 
+    def _take_over(self) -> None:
+        """The child ended without an answer: every evaluation it was sent computed again here, in
+        order, on a copy of the network (the ``eval`` streams advance as the child's did); those not
+        yet received are handed on. From here on every evaluation is computed in this process."""
+        import copy
+
+        learners = self.learners
+        config, task = learners.config, learners.task
+        owed = set(self._waiting)
+        self._waiting.clear()
+        self._reap()
+        network = copy.deepcopy(learners.network)
+        streams = list(self._initial)
+        for index, weights, restarted in self._sent:
+            for row, stream in restarted.items():
+                streams[row] = stream
+            network.load_learner_params([torch.from_numpy(w) for w in weights])
+            metrics = greedy_metrics(config, task, network.act, [s.eval for s in streams], config.eval_starts)
+            metrics.update(value_extremes(network, task.region, config.eval_grid))
+            if index in owed:
+                self._finished.append((index, metrics))
+        self._finished.sort(key=lambda pair: pair[0])
+        self._alone = True
+
     def submit(self, index: int) -> None:
+        if self._alone:
+            return super().submit(index)
         # The child reads the next weights only after it has answered: take its answer first
         # (no deadlock when both sides send more than a pipe holds).
-        while self._waiting:
-            self._finished.append(self._receive())
-        self._send("evaluate", index)
+        try:
+            while self._waiting:
+                self._finished.append(self._receive())
+        except _ChildEnded:
+            self._take_over()
+            return super().submit(index)
         self._waiting.append(index)
+        try:
+            self._send("evaluate", index)   # recorded in _sent before it is sent
+        except _ChildEnded:
+            self._take_over()
 
     def collect(self, through: int) -> list:
-        while self._waiting and (self._waiting[0] <= through or self._connection.poll()):
-            self._finished.append(self._receive())
+        if not self._alone:
+            try:
+                while self._waiting and (self._waiting[0] <= through or self._connection.poll()):
+                    self._finished.append(self._receive())
+            except _ChildEnded:
+                self._take_over()
         return super().collect(through)
 
     def final(self) -> dict:
         # The final evaluation is the longest (final_eval_starts starts per learner): both
         # processes compute it, each for half of the learners (the child sends the eval streams of
         # this process's half first), unless the plant steps its rows together.
-        while self._waiting:
-            self._finished.append(self._receive())
         learners = self.learners
+        if not self._alone:
+            try:
+                while self._waiting:
+                    self._finished.append(self._receive())
+            except _ChildEnded:
+                self._take_over()
+        if self._alone:
+            return super().final()
         half = len(learners.streams) // 2 if learners.task.system.rows_independent else 0
-        self._send("final", half)
-        self._waiting.append(half)
-        for row, eval_stream in self._answer()[2].items():
+        try:
+            self._send("final", half)
+            self._waiting.append(half)
+            swapped = self._answer()[2]
+        except _ChildEnded:
+            self._take_over()
+            return super().final()
+        for row, eval_stream in swapped.items():
             learners.streams[row].eval = eval_stream
         parts = [_final_of_rows(learners, range(half))] if half else []
-        parts.append(self._receive()[1])
+        try:
+            parts.append(self._receive()[1])
+        except _ChildEnded:
+            # the child's rows: their streams advanced here as the child's were (the replay draws from
+            # this process's rows too, which have had their final evaluation), then evaluated here
+            self._take_over()
+            parts.append(_final_of_rows(learners, range(half, len(learners.streams))))
         metrics = {key: np.concatenate([np.asarray(part[key]) for part in parts]) for key in parts[0]}
         metrics.update(value_extremes(learners.network, learners.task.region, learners.config.eval_grid))
         return metrics
 
-    def close(self) -> None:
-        if self._waiting:       # closed early (an error here): the child's work is not wanted
-            os.kill(self._pid, signal.SIGKILL)
-        self._connection.close()
+    def _reap(self) -> None:
+        if self._pid is None:
+            return
         try:
             os.waitpid(self._pid, 0)
         except ChildProcessError:
             pass
+        self._pid = None
+
+    def close(self) -> None:
+        if self._pid is not None and self._waiting:   # closed early (an error here): the child's work is not wanted
+            os.kill(self._pid, signal.SIGKILL)
+        self._connection.close()
+        self._reap()
+
+
+class _ChildEnded(Exception):
+    """The evaluation process ended without an answer."""
 
 
 def _serve(learners: Learners, connection) -> None:

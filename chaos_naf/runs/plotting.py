@@ -14,8 +14,8 @@ from ..paper.evaluation import grid_over_region
 from .outcomes import mean_confidence_interval
 
 __all__ = ["book_style", "BOOK_DPI", "TEXT_WIDTH_INCHES", "legend", "plot_attractor", "plot_region",
-           "plot_learning_curve", "plot_time_response", "plot_control_map", "ATTRACTOR_GREY",
-           "KEPT_ORANGE"]
+           "plot_learning_curve", "plot_mean_and_interval", "plot_time_response", "plot_control_map",
+           "plot_capture_map", "CAPTURE_OUTCOMES", "ATTRACTOR_GREY", "KEPT_ORANGE"]
 
 #: Colours of Fig. 5: uncontrolled states in grey, kept (near-stationary) states in orange.
 ATTRACTOR_GREY = "0.55"
@@ -116,18 +116,37 @@ def plot_learning_curve(curves, confidence: float = 0.99, ax=None, label: str | 
     """Fig. 6: ``curves`` of shape (M, E) (behaviours × learners); the mean over learners as a line
     and the Student-t ``confidence`` interval as a band, both ignoring NaN. A 1-D array is one
     learner (no band). Behaviours are numbered from 1 on the horizontal axis. Returns the Figure."""
-    fig, ax = _new_axes(ax, figsize=(6.0, 3.8))
     curves = np.asarray(curves, dtype=float)
     if curves.ndim == 1:
         curves = curves[:, None]
     if curves.ndim != 2:
         raise ValueError(f"curves must have shape (M, E); got {curves.shape}")
     mean, low, high = mean_confidence_interval(curves, confidence, axis=1)
-    episodes = np.arange(1, len(curves) + 1)
-    (line,) = ax.plot(episodes, mean, label=label, color=color)
-    if curves.shape[1] > 1:
-        ax.fill_between(episodes, low, high, color=line.get_color(), alpha=0.25, linewidth=0,
-                        label=None if label is None else f"{confidence:.0%} interval")
+    if curves.shape[1] == 1:
+        low = high = None
+    return plot_mean_and_interval(mean, low, high, confidence, ax=ax, label=label, color=color)
+
+
+def plot_mean_and_interval(mean, low=None, high=None, confidence: float = 0.99, ax=None,
+                           label: str | None = None, color=None):
+    """Fig. 6 from numbers already reduced: the mean learning curve ``mean`` (M,) as a line and its
+    ``confidence`` interval ``[low, high]`` (M,) as a band (None, or NaN entries: no band there),
+    e.g. the ``learning_curve`` of a run's summary.json. Behaviours are numbered from 1. Returns the
+    Figure."""
+    fig, ax = _new_axes(ax, figsize=(6.0, 3.8))
+    mean = np.asarray(mean, dtype=float).ravel()
+    episodes = np.arange(1, len(mean) + 1)
+    (line,) = ax.plot(episodes, mean, label=label, color=color, marker="o" if len(mean) == 1 else None)
+    if low is not None and high is not None:
+        low, high = np.asarray(low, dtype=float).ravel(), np.asarray(high, dtype=float).ravel()
+        if low.shape != mean.shape or high.shape != mean.shape:
+            raise ValueError(f"the interval ({low.shape}, {high.shape}) does not fit the mean {mean.shape}")
+        if len(mean) == 1 and np.isfinite(low[0]) and np.isfinite(high[0]):   # one behaviour: a bar
+            ax.errorbar(episodes, mean, yerr=[mean - low, high - mean], color=line.get_color(), capsize=4,
+                        linestyle="none", label=None if label is None else f"{confidence:.0%} interval")
+        elif np.any(np.isfinite(low) & np.isfinite(high)):
+            ax.fill_between(episodes, low, high, color=line.get_color(), alpha=0.25, linewidth=0,
+                            label=None if label is None else f"{confidence:.0%} interval")
     ax.set_xlabel("behaviour (episode)")
     ax.set_ylabel("mean immediate reward")
     if label is not None:
@@ -150,7 +169,7 @@ def _one_series(name: str, values) -> np.ndarray:
 def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_k$"), axes=None):
     """Fig. 7: the states ``trajectory`` (K+1, n) and the inputs ``inputs`` (K, m) against k, one
     panel per state component and one for u. Leading or trailing unit axes (e.g. a single learner
-    and start of :func:`chaos_naf.evaluate.rollout`) are squeezed. With ``region`` the bounds of D
+    and start of :func:`chaos_naf.simulate`) are squeezed. With ``region`` the bounds of D
     are dashed lines and the steps where the state lies in D are shaded. Returns the Figure."""
     import matplotlib.pyplot as plt
 
@@ -220,13 +239,26 @@ def plot_control_map(controller_or_function, region, points: int = 101, mark=Non
     :class:`~chaos_naf.ours.sb3.SB3Actors` (its ``act``; learner ``learner`` is drawn) or a
     function of transformed states ``s`` (B, n) returning inputs (B,) or (B, m).
     (A Controller *called* on states applies phi itself; here the grid is already in D'.) ``mark`` (transformed coordinates, e.g. the converged state of Fig. 7) gets a cross.
-    The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). Returns the Figure.
+    The colour scale is symmetric about 0 (``vmax`` defaults to the largest |u|). For a map of one
+    state, u is drawn against s as a line. Returns the Figure.
     """
 
     fig, ax = _new_axes(ax, figsize=(5.2, 4.3))
+    half = region.half_width
+    if len(half) == 1:  # a map of one state: u against s
+        grid = np.linspace(-half[0], half[0], points)[:, None]
+        u = _control_values(controller_or_function, grid, learner)
+        ax.plot(grid[:, 0], u, color="tab:red", linewidth=1.2)
+        ax.axhline(0.0, color="0.6", linewidth=0.8)
+        if mark is not None:
+            ax.axvline(float(np.ravel(mark)[0]), color="k", linestyle=":", linewidth=1)
+        ax.set_xlabel("$s$")
+        ax.set_ylabel(colorbar_label)
+        return fig
+    if len(half) != 2:
+        raise ValueError(f"the control map is drawn over a region of 1 or 2 dimensions; D has {len(half)}")
     grid = grid_over_region(region, points)
     u = _control_values(controller_or_function, grid, learner).reshape(points, points)
-    half = region.half_width
     extent = (-half[0], half[0], -half[1], half[1])
     scale = float(np.nanmax(np.abs(u))) if vmax is None else float(vmax)
     scale = scale if scale > 0 else 1.0
@@ -239,4 +271,52 @@ def plot_control_map(controller_or_function, region, points: int = 101, mark=Non
                 linestyle="none")
     ax.set_xlabel("$s^x$")
     ax.set_ylabel("$s^y$")
+    return fig
+
+
+#: What :func:`plot_capture_map` colours, by outcome code: (label, colour).
+CAPTURE_OUTCOMES = ((0, "leaves $D$ (or diverges)", "0.88"), (1, "ends in $D$", "tab:orange"),
+                    (2, "ends within tolerance of a true fixed point", "tab:green"))
+
+
+def plot_capture_map(outcome, region, mark=None, ax=None, *, title: str | None = None):
+    """The starts of a grid over D by their outcome after K closed-loop steps (the basins figure of
+    chapter 7): ``outcome`` of shape (P, P) for a map of two states (rows: y, columns: x, over D in
+    the map's coordinates) or (P,) for one, holding the codes of :data:`CAPTURE_OUTCOMES` (0 leaves
+    D, 1 ends in D, 2 ends at a true fixed point). ``mark`` (the map's coordinates, e.g. x_hat_f)
+    gets a plus. Returns the Figure."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    fig, ax = _new_axes(ax, figsize=(5.2, 4.3))
+    outcome = np.asarray(outcome)
+    low, high = np.asarray(region.low, dtype=float), np.asarray(region.high, dtype=float)
+    colours = ListedColormap([colour for _, _, colour in CAPTURE_OUTCOMES])
+    if outcome.ndim == 1:
+        if len(low) != 1:
+            raise ValueError(f"an outcome of shape {outcome.shape} needs a region of one dimension")
+        image = outcome[None, :]
+        extent = (low[0], high[0], 0.0, 1.0)
+        ax.set_yticks([])
+        ax.set_xlabel("$x_0$")
+    elif outcome.ndim == 2:
+        if len(low) != 2:
+            raise ValueError(f"an outcome of shape {outcome.shape} needs a region of two dimensions")
+        image = outcome
+        extent = (low[0], high[0], low[1], high[1])
+        ax.set_xlabel("$x$")
+        ax.set_ylabel("$y$")
+    else:
+        raise ValueError(f"outcome must have shape (P,) or (P, P); got {outcome.shape}")
+    ax.imshow(image, origin="lower", extent=extent, cmap=colours, vmin=0, vmax=len(CAPTURE_OUTCOMES) - 1,
+              interpolation="nearest", aspect="auto")
+    if mark is not None:
+        mark = np.asarray(mark, dtype=float).ravel()
+        ax.plot(mark[0], mark[1] if len(mark) > 1 else 0.5, "k+", markersize=10, markeredgewidth=1.5)
+    present = set(np.unique(outcome).tolist())
+    handles = [Patch(color=colour, label=label) for code, label, colour in CAPTURE_OUTCOMES if code in present]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14 if outcome.ndim == 2 else -0.3),
+              fontsize="small", ncol=1, frameon=False)
+    if title is not None:
+        ax.set_title(title, fontsize="small")
     return fig

@@ -26,6 +26,8 @@ with its evaluation, while the next behaviour trains). Columns:
 =====================  ===========================================================================
 
 The numbers are those of ``history.npz`` (to every digit: written with ``repr``); NaN is ``nan``.
+:class:`TensorBoardLog` writes the same records as TensorBoard scalars (``chaos-naf train
+--tensorboard LOGDIR``; needs the ``tensorboard`` package).
 Restarts are seen by watching each row's seed change from one call to the next (no state of another
 module is read); a restart right after the first behaviour of a retraining round is not seen.
 """
@@ -42,7 +44,7 @@ import numpy as np
 
 from ..paper.algorithm import BehaviourEnd, BehaviourHook
 
-__all__ = ["CsvProgressLog", "COLUMNS", "read_progress"]
+__all__ = ["CsvProgressLog", "TensorBoardLog", "tensorboard_missing", "COLUMNS", "read_progress"]
 
 COLUMNS = ("stage", "behaviour", "learner", "seed", "restarts", "learning_curve", "training_reward",
            "capture_fraction", "td_loss", "max_value", "elapsed_s")
@@ -56,20 +58,53 @@ def _number(value) -> str:
     return repr(value) if np.isfinite(value) else ("nan" if np.isnan(value) else repr(value))
 
 
-class CsvProgressLog(BehaviourHook):
+class _BehaviourRows(BehaviourHook):
+    """What a progress log records after each behaviour: the rows of :data:`COLUMNS` (without
+    ``elapsed_s``), one per learner, with the stage and the restarts seen by watching the seeds.
+    ``seeds``: the seeds the run starts with (lets a restart after behaviour 1 be seen). It only
+    reads, so training need not wait for it (``may_change_learners`` is False)."""
+
+    def __init__(self, seeds: Sequence[int] | None = None):
+        self.stage = -1
+        self._first_seeds = None if seeds is None else [int(s) for s in seeds]
+        self._seeds: list[int] | None = None
+        self._restarts: np.ndarray | None = None
+        self._last_index = None
+
+    def may_change_learners(self, index: int) -> bool:
+        return False
+
+    def _rows(self, end: BehaviourEnd) -> list[tuple]:
+        """``(stage, behaviour, learner, seed, restarts, {record: value})`` per learner of ``end``."""
+        current = [int(s) for s in end.learners.seeds]
+        if self._last_index is None or end.index <= self._last_index or len(current) != len(self._seeds):
+            # a new stage: the first training, or a retraining round that starts again at behaviour 1
+            self.stage += 1
+            first = self._first_seeds if self.stage == 0 else None
+            self._seeds = list(first) if first is not None and len(first) == len(current) else list(current)
+            self._restarts = np.zeros(len(current), dtype=np.int64)
+        self._last_index = end.index
+        measured = self._seeds
+        self._restarts += np.array([a != b for a, b in zip(measured, current)], dtype=np.int64)
+        rows = []
+        for i, seed in enumerate(measured):
+            values = {key: float(np.asarray(end.history[key])[end.index, i]) if key in end.history else float("nan")
+                      for key in _RECORDS}
+            rows.append((self.stage, end.index + 1, i, seed, int(self._restarts[i]), values))
+        self._seeds = current
+        return rows
+
+
+class CsvProgressLog(_BehaviourRows):
     """Write the header to ``path`` now (replacing what was there), then append E rows after each
     behaviour. ``seeds``: the seeds the run starts with (lets a restart after behaviour 1 be seen);
     ``fsync``: force each behaviour's rows to disk, not only to the operating system. It only
     writes, so training need not wait for it (``may_change_learners`` is False)."""
 
     def __init__(self, path, seeds: Sequence[int] | None = None, *, fsync: bool = True):
+        super().__init__(seeds)
         self.path = Path(path)
         self.fsync = bool(fsync)
-        self.stage = -1
-        self._first_seeds = None if seeds is None else [int(s) for s in seeds]
-        self._seeds: list[int] | None = None
-        self._restarts: np.ndarray | None = None
-        self._last_index = None
         self._started = time.perf_counter()
         self.rows_written = 0
         self._write(",".join(COLUMNS) + "\n", mode="w")
@@ -81,30 +116,56 @@ class CsvProgressLog(BehaviourHook):
             if self.fsync:
                 os.fsync(file.fileno())
 
-    def may_change_learners(self, index: int) -> bool:
-        return False
-
     def __call__(self, end: BehaviourEnd) -> None:
-        current = [int(s) for s in end.learners.seeds]
-        if self._last_index is None or end.index <= self._last_index or len(current) != len(self._seeds):
-            # a new stage: the first training, or a retraining round that starts again at behaviour 1
-            self.stage += 1
-            first = self._first_seeds if self.stage == 0 else None
-            self._seeds = list(first) if first is not None and len(first) == len(current) else list(current)
-            self._restarts = np.zeros(len(current), dtype=np.int64)
-        self._last_index = end.index
-        measured = self._seeds
-        self._restarts += np.array([a != b for a, b in zip(measured, current)], dtype=np.int64)
+        rows = self._rows(end)
         elapsed = time.perf_counter() - self._started
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")
-        for i, seed in enumerate(measured):
-            values = [_number(np.asarray(end.history[key])[end.index, i]) if key in end.history else "nan"
-                      for key in _RECORDS]
-            writer.writerow([self.stage, end.index + 1, i, seed, int(self._restarts[i]), *values, f"{elapsed:.3f}"])
+        for stage, behaviour, learner, seed, restarts, values in rows:
+            writer.writerow([stage, behaviour, learner, seed, restarts, *(_number(values[key]) for key in _RECORDS),
+                             f"{elapsed:.3f}"])
         self._write(buffer.getvalue())
-        self.rows_written += len(measured)
-        self._seeds = current
+        self.rows_written += len(rows)
+
+
+def tensorboard_missing() -> str | None:
+    """None when :class:`TensorBoardLog` can write (the ``tensorboard`` package and torch's
+    ``SummaryWriter`` import), else why not, in a few words."""
+    try:
+        import tensorboard  # noqa: F401
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+    except ImportError as error:
+        return " ".join(str(error).split()) or "it cannot be imported"
+    return None
+
+
+class TensorBoardLog(_BehaviourRows):
+    """The records of :class:`CsvProgressLog` as TensorBoard scalars, through torch's
+    ``SummaryWriter`` (needs the ``tensorboard`` package): after each behaviour, for each learner
+    row i, the scalars ``RECORD/learner_i`` for the records ``learning_curve``, ``training_reward``,
+    ``capture_fraction``, ``td_loss``, ``max_value`` and ``seed/learner_i``, ``restarts/learner_i``,
+    at step = the behaviour (1..M), written to ``logdir`` and flushed. A retraining round of
+    ``bias-removal`` (stage k >= 1) writes ``stage_k/RECORD/learner_i``. NaN (no TD loss yet) is
+    written as NaN. :meth:`close` when the run ends."""
+
+    def __init__(self, logdir, seeds: Sequence[int] | None = None):
+        super().__init__(seeds)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.logdir = Path(logdir)
+        self.writer = SummaryWriter(log_dir=str(self.logdir))
+        self.scalars_written = 0
+
+    def __call__(self, end: BehaviourEnd) -> None:
+        for stage, behaviour, learner, seed, restarts, values in self._rows(end):
+            prefix = "" if stage == 0 else f"stage_{stage}/"
+            for key, value in (*values.items(), ("seed", float(seed)), ("restarts", float(restarts))):
+                self.writer.add_scalar(f"{prefix}{key}/learner_{learner}", value, behaviour)
+                self.scalars_written += 1
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
 
 
 def read_progress(path) -> dict:

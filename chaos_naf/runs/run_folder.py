@@ -63,12 +63,13 @@ import numpy as np
 from .. import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
-from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, write_text_atomically
+from ..paper.files import OWNER_TAG, dumps_json, read_regular_file, host_name, owner_is_gone, owner_tag, write_text_atomically
 from .outcomes import mean_confidence_interval, share_confidence_interval
 
 __all__ = ["RunFolderError", "FINAL_METRICS", "check_out_dir", "write_run", "RunWriter", "read_summary",
            "learner_rows", "aggregate", "SUMMARY_FORMAT", "path_inside", "load_controllers",
            "remove_stale_temporaries", "MAX_SUMMARY_BYTES", "check_evaluation_fits", "recorded_files",
+           "check_consistent", "run_system_record", "check_path_text", "check_free_space", "run_size_estimate", "check_controllers_fit", "SHARED_RECORDS",
            "foreign_content", "LOCK_FORMAT"]
 
 #: The largest summary.json ``evaluate`` reads (a 100-learner summary is well under a megabyte).
@@ -186,6 +187,23 @@ def remove_stale_temporaries(target: Path) -> list[Path]:
     return done
 
 
+#: The longest name of one file or folder (POSIX's NAME_MAX of the usual filesystems).
+NAME_MAX = 255
+
+
+def check_path_text(text: str, flag: str) -> None:
+    """Refuse (:class:`RunFolderError`, one line) a path the program could not name in its output
+    or that no filesystem holds, before it is looked at: bytes that are not UTF-8, or a part
+    longer than :data:`NAME_MAX` bytes."""
+    try:
+        encoded = [part.encode("utf-8") for part in text.split("/")]
+    except UnicodeEncodeError:
+        raise RunFolderError(f"{flag} {text!r} is not valid UTF-8; name it in UTF-8") from None
+    if any(len(part) > NAME_MAX for part in encoded):
+        raise RunFolderError(f"{flag} {text[:60]!r}...: a name in it is longer than the {NAME_MAX} bytes a "
+                             f"filesystem allows") from None
+
+
 def _target(out) -> Path:
     """``out`` as the absolute path a run is written to, refused (one line) when it cannot be one."""
     if not isinstance(out, (str, os.PathLike)):
@@ -195,6 +213,7 @@ def _target(out) -> Path:
         raise RunFolderError(f"--out must name a folder; got {text!r}")
     if "\0" in text:
         raise RunFolderError(f"--out {text!r} contains a NUL character")
+    check_path_text(text, "--out")
     out = Path(text)
     if os.path.basename(text.rstrip("/" + os.sep)) in (".", "..") and text.strip() not in (".", "./"):
         raise RunFolderError(f"--out {text!r} ends in {os.path.basename(text.rstrip('/' + os.sep))!r}, so it names "
@@ -241,32 +260,11 @@ def _is_clean_relative(name) -> bool:
     return not path.is_absolute() and path.as_posix() == name and all(part not in (".", "..") for part in path.parts)
 
 
-def _read_small_regular_file(path: Path, limit: int) -> bytes | None:
-    """The bytes of ``path`` when it is a regular file (not a link, a pipe or a device) of at most
-    ``limit`` bytes; None otherwise (a device is never opened, a pipe never waited on)."""
-    try:
-        if not stat.S_ISREG(os.lstat(path).st_mode):
-            return None
-        handle = os.open(path, os.O_RDONLY | _NOFOLLOW | getattr(os, "O_NONBLOCK", 0))
-    except OSError:
-        return None
-    try:
-        info = os.fstat(handle)
-        if not stat.S_ISREG(info.st_mode) or info.st_size > limit:
-            return None
-        with os.fdopen(handle, "rb", closefd=False) as stream:
-            return stream.read(limit + 1)
-    except OSError:
-        return None
-    finally:
-        os.close(handle)
-
-
 def recorded_files(folder) -> set[str] | None:
     """The files a run folder records as its own: the ``files`` of its ``summary.json`` (which
     lists itself). None when ``folder`` holds no such summary (a regular file of at most
     :data:`MAX_SUMMARY_BYTES`, of :data:`SUMMARY_FORMAT`, listing clean relative paths)."""
-    data = _read_small_regular_file(Path(folder) / "summary.json", MAX_SUMMARY_BYTES)
+    data = read_regular_file(Path(folder) / "summary.json", MAX_SUMMARY_BYTES)
     if data is None:
         return None
     try:
@@ -662,10 +660,18 @@ class RunWriter:
     def publish(self, result: TrainingResult) -> dict:
         """Write ``result`` into the temporary folder (with the files already there, such as the
         progress log, listed in the summary as the run's) and move it into place. Returns the
-        summary."""
+        summary. Where the run cannot be written (the disk fills), the trained learners are kept
+        as controller files in a folder the one-line :class:`RunFolderError` names."""
         if self.folder is None or self._handed_over:
             raise RuntimeError("RunWriter.publish: use it once, inside its with block")
-        summary = _write_folder(result, result.config, list(result.seeds), self.folder)
+        try:
+            summary = _write_folder(result, result.config, list(result.seeds), self.folder)
+        except OSError as error:     # leaving the block then keeps the progress log, as after any failure
+            kept = _keep_learners(result, self.folder, self.out)
+            where = (f"the trained learners are kept as controller files in {str(kept)!r}" if kept is not None
+                     else "the trained learners could not be kept anywhere either")
+            raise RunFolderError(f"could not write the run into {str(self.out)!r} "
+                                 f"({error.strerror or error}); {where}") from None
         self._handed_over = True    # from here the folder is in place, or kept and named in the error
         _publish(self.folder, self.out, self.overwrite)
         return summary
@@ -685,6 +691,71 @@ class RunWriter:
             for folder in self._made:       # the deepest first; only while empty
                 with contextlib.suppress(OSError):
                     folder.rmdir()
+
+
+def _keep_learners(result: TrainingResult, temporary: Path, out: Path) -> Path | None:
+    """After a failed write: the run's partial files removed (all but the progress log), then
+    every learner written as a controller file, in the temporary folder renamed to a visible
+    ``OUT.unwritten-TIME-PID`` sibling, or else in a new folder of the system's temporary folder.
+    Returns the folder, or None when neither could hold them (it is removed)."""
+    import tempfile
+
+    for relative, entry in sorted(_tree(temporary), reverse=True):
+        if relative != "progress.csv":
+            with contextlib.suppress(OSError):
+                os.rmdir(entry.path) if entry.is_dir(follow_symlinks=False) else os.unlink(entry.path)
+
+    def write_into(folder: Path) -> bool:
+        try:
+            (folder / "controllers").mkdir(exist_ok=True)
+            width = max(3, len(str(len(result.seeds) - 1)))
+            for i in range(len(result.seeds)):
+                Controller.from_training(result, i).save(folder / f"controllers/learner_{i:0{width}d}.pt")
+            return True
+        except OSError:
+            shutil.rmtree(folder / "controllers", ignore_errors=True)
+            return False
+
+    if write_into(temporary):
+        kept = _keep_beside(temporary, out, "unwritten")
+        if kept is not None:
+            return kept
+    try:
+        elsewhere = Path(tempfile.mkdtemp(prefix=f"chaos-naf-{out.name[:60]}-unwritten-"))
+    except OSError:
+        return None
+    if write_into(elsewhere):
+        return elsewhere
+    shutil.rmtree(elsewhere, ignore_errors=True)
+    return None
+
+
+def run_size_estimate(config, n_learners: int, state_dim: int = 2, input_dim: int = 1) -> int:
+    """Bytes a run folder of ``n_learners`` learners takes (an upper estimate): the controller
+    files (weights and metadata), ``history.npz``, ``summary.json`` and the progress log."""
+    widths = [state_dim, *config.hidden, 1 + input_dim + input_dim * (input_dim + 1) // 2]
+    params = sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
+    controller = params * 4 + 16 * 1024 + 40 * config.behaviours
+    per_learner = controller + config.behaviours * (12 * 8 + 60 + 250) + 4 * 1024
+    return int(n_learners * per_learner + 64 * 1024)
+
+
+def check_free_space(out, needed: int) -> None:
+    """Refuse (:class:`RunFolderError`) a run whose folder would not fit twice (the temporary
+    folder, then the controllers kept should writing fail) in the free space of the filesystem
+    that holds ``out``, before training."""
+    out = Path(out)
+    folder = out.parent
+    while not os.path.lexists(folder) and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < 2 * needed:
+        raise RunFolderError(f"--out {str(out)!r}: the run takes about {needed / 2 ** 20:.3g} MiB and the "
+                             f"filesystem of {str(folder)!r} has {free / 2 ** 20:.3g} MiB free (twice the run's "
+                             f"size is needed); free some space or write the run elsewhere")
 
 
 def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
@@ -757,6 +828,7 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
                            "ci99_low": [None if s[1] is None else s[1][0] for s in curve_stats],
                            "ci99_high": [None if s[1] is None else s[1][1] for s in curve_stats]},
     }
+    check_consistent(summary, [(row, Controller.load(folder / row["controller"]).metadata) for row in rows], folder)
     written = {relative for relative, entry in _tree(folder) if not entry.is_dir(follow_symlinks=False)}
     summary["files"] = sorted({*written, "summary.json"})
     write_text_atomically(folder / "summary.json", dumps_json(summary, indent=2) + "\n")
@@ -784,6 +856,7 @@ def read_summary(folder) -> dict:
     (at most :data:`MAX_SUMMARY_BYTES`, inside the folder) with a non-empty list of learners, each
     naming its controller file by a relative path, and a ``config`` and ``system`` that are
     objects when present."""
+    check_path_text(os.fspath(folder), "DIR")
     folder = Path(folder)
     if not folder.is_dir():
         raise RunFolderError(f"DIR {str(folder)!r} is not a folder (expected one written by 'chaos-naf train')")
@@ -817,11 +890,81 @@ def read_summary(folder) -> dict:
     return summary
 
 
-def load_controllers(folder, summary: dict, system) -> list:
+#: What a summary and each of its controller files both record. They must agree; where they do
+#: not, the controllers' metadata are the truth and the run folder is refused.
+SHARED_RECORDS = ("system", "config", "region", "fixed_point", "period", "orbit")
+
+
+def _canonical(value) -> str:
+    return json.dumps(value, sort_keys=True, allow_nan=True, default=str)
+
+
+def _short(value, limit: int = 120) -> str:
+    text = _canonical(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def check_consistent(summary: dict, metadata: list, folder) -> None:
+    """Refuse (:class:`RunFolderError`, one line) a summary that contradicts the metadata of its
+    controller files: ``metadata`` holds ``(row, controller metadata)`` for the learners of
+    ``summary``, the truth for the system (name and parameters), the configuration, the region,
+    the estimated fixed point, the period and the orbit (:data:`SHARED_RECORDS`) and the seed.
+    A record that one side does not hold (an older file) is not compared. ``train`` runs this on
+    the folder it writes, ``evaluate`` and ``train --config`` on the folder they read."""
+    where = f"{str(Path(folder) / 'summary.json')!r}"
+    for row, meta in metadata:
+        what = f"controller file {row['controller']!r}"
+        if not isinstance(meta, dict):
+            raise RunFolderError(f"{what} in {str(folder)!r} has no metadata object")
+        seed = meta.get("seed")
+        if seed is not None and row.get("seed") is not None and _canonical(row["seed"]) != _canonical(seed):
+            raise RunFolderError(f"{where} gives {what} the seed {_short(row['seed'])}, but the file was trained "
+                                 f"with seed {_short(seed)}; the summary was edited or belongs to another run")
+        for key in SHARED_RECORDS:
+            if key not in meta or summary.get(key) is None:
+                continue
+            truth, told = meta[key], summary[key]
+            if key == "system" and isinstance(truth, dict) and isinstance(told, dict):
+                truth = {k: truth.get(k) for k in ("name", "parameters")}
+                told = {k: told.get(k) for k in ("name", "parameters")}
+            if _canonical(told) != _canonical(truth):
+                raise RunFolderError(f"{where} contradicts {what}: {_difference(key, told, truth)}; the "
+                                     f"controllers' metadata are the truth (the summary was edited or belongs to "
+                                     f"another run)")
+
+
+def _difference(key: str, told, truth) -> str:
+    """The first entry where the summary's record ``told`` and the file's ``truth`` differ."""
+    if isinstance(told, dict) and isinstance(truth, dict):
+        for name in sorted(set(told) | set(truth), key=str):
+            if _canonical(told.get(name)) != _canonical(truth.get(name)):
+                return _difference(f"{key}.{name}", told.get(name), truth.get(name))
+    return f"its {key} is {_short(told)}, the file's {_short(truth)}"
+
+
+def run_system_record(summary: dict, metadata: list) -> dict:
+    """The system record a run trained on: the controllers' (which :func:`check_consistent` has
+    found to agree with the summary), else the summary's; the first summaries, which record
+    none, trained the Gumowski-Mira map with the config's b and eta."""
+    for _, meta in metadata:
+        record = meta.get("system") if isinstance(meta, dict) else None
+        if isinstance(record, dict) and "name" in record:
+            return {"name": record["name"], "parameters": record.get("parameters") or {}}
+    record = dict(summary.get("system") or {})
+    record.setdefault("name", "gumowski-mira")
+    if not record.get("parameters") and record["name"] == "gumowski-mira":
+        config = summary.get("config") or {}
+        from ..paper.config import AlgorithmConfig
+
+        record["parameters"] = {"b": config.get("b", AlgorithmConfig.b), "eta": config.get("eta", AlgorithmConfig.eta)}
+    return record
+
+
+def load_controllers(folder, summary: dict) -> list:
     """``(row, Controller)`` for every learner of ``summary``: each controller file read only from
-    inside ``folder`` (:func:`path_inside`), checked by :meth:`Controller.load` and against
-    ``system``'s state and input dimensions and its recorded reward weights. One-line
-    :class:`RunFolderError` otherwise."""
+    inside ``folder`` (:func:`path_inside`), checked by :meth:`Controller.load` and its recorded
+    reward weights, and the summary checked against the files (:func:`check_consistent`).
+    One-line :class:`RunFolderError` otherwise."""
     from ..paper.controller import ControllerFileError
     from ..paper.validation import check_number
 
@@ -833,10 +976,6 @@ def load_controllers(folder, summary: dict, system) -> list:
         except ControllerFileError as error:
             raise RunFolderError(str(error)) from None
         where = f"controller file {str(Path(folder) / row['controller'])!r}"
-        if (controller.state_dim, controller.input_dim) != (system.state_dim, system.input_dim):
-            raise RunFolderError(f"{where} controls {controller.state_dim} state(s) with {controller.input_dim} "
-                                 f"input(s), but the run's system {system.name!r} has {system.state_dim} and "
-                                 f"{system.input_dim}")
         config = controller.metadata.get("config")
         if config is not None:
             try:
@@ -848,13 +987,26 @@ def load_controllers(folder, summary: dict, system) -> list:
             except ValueError as error:
                 raise RunFolderError(f"{where} has invalid metadata: {error}") from None
         loaded.append((row, controller))
+    check_consistent(summary, [(row, controller.metadata) for row, controller in loaded], folder)
     return loaded
 
 
-def check_evaluation_fits(starts: int, system) -> None:
-    """Refuse (:class:`RunFolderError`) a number of closed-loop starts whose arrays cannot fit in
-    this machine's memory, before any is allocated."""
-    from ..paper.config import physical_memory_bytes
+def check_controllers_fit(folder, loaded: list, system) -> None:
+    """Refuse (:class:`RunFolderError`) a controller whose state and input dimensions are not
+    ``system``'s."""
+    for row, controller in loaded:
+        if (controller.state_dim, controller.input_dim) != (system.state_dim, system.input_dim):
+            where = f"controller file {str(Path(folder) / row['controller'])!r}"
+            raise RunFolderError(f"{where} controls {controller.state_dim} state(s) with {controller.input_dim} "
+                                 f"input(s), but the run's system {system.name!r} has {system.state_dim} and "
+                                 f"{system.input_dim}")
+
+
+def check_evaluation_fits(starts: int, system, *, steps: int = 0, burn_in: int = 0, controllers: int = 1) -> None:
+    """Refuse (:class:`RunFolderError`) closed loops of ``starts`` starts whose arrays cannot fit in
+    this machine's memory, or whose steps (``burn_in`` once, then ``steps`` per controller) exceed
+    :data:`~chaos_naf.paper.config.MAX_WORK`, before any is allocated."""
+    from ..paper.config import ConfigError, check_work, physical_memory_bytes
 
     available = physical_memory_bytes()
     needed = int(starts) * (system.state_dim + system.input_dim + 8) * 8 * 12
@@ -862,3 +1014,8 @@ def check_evaluation_fits(starts: int, system) -> None:
         most = available // ((system.state_dim + system.input_dim + 8) * 8 * 12)
         raise RunFolderError(f"--starts {starts}: the closed loops need about {needed / 2 ** 30:.3g} GiB of memory, "
                              f"more than the {available / 2 ** 30:.3g} GiB this machine has; use at most {most}")
+    try:
+        check_work({"burn-in": int(starts) * int(burn_in), "closed loops": int(starts) * int(steps) * int(controllers)},
+                   f"evaluating {controllers} controller(s) from {starts} starts for {steps} steps")
+    except ConfigError as error:
+        raise RunFolderError(str(error)) from None

@@ -1,4 +1,4 @@
-"""Chapter 11's runs: Stable-Baselines3 learners (:mod:`chaos_naf.ours.sb3`) trained and cached,
+"""Chapter 12's runs: Stable-Baselines3 learners (:mod:`chaos_naf.ours.sb3`) trained and cached,
 and the comparison table beside the book's NAF runs.
 
 * :func:`train_rows` — the SB3 learners of several rows (agent, settings, seeds, budget), one
