@@ -120,6 +120,7 @@ _EXPORTS = {
     # run infrastructure (chaos_naf.runs)
     "cached_train": "runs.cache",
     "evaluate": "runs.run_evaluation",
+    "train_run": "runs.run_folder",
 }
 
 __all__ = ["__version__", *_EXPORTS]

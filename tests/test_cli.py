@@ -164,7 +164,7 @@ def test_summary_json(run_dir):
 
 def test_a_share_over_few_learners_has_a_wilson_interval_inside_0_1():
     from chaos_naf.runs.outcomes import share_confidence_interval
-    from chaos_naf.runs.run_folder import aggregate, share_and_interval
+    from chaos_naf.runs.outcomes import aggregate, share_and_interval
 
     # two learners of 64 starts: Student's t with one degree of freedom gave -27.3..28.4
     mean, (low, high), count = share_and_interval([36 / 64, 0.0, None, float("nan")], 64)
@@ -305,3 +305,23 @@ def test_evaluate_rejects_a_folder_without_summary(tmp_path, capsys):
     (tmp_path / "summary.json").write_text("{broken")
     assert cli.main(["evaluate", str(tmp_path)]) == 2
     assert "not a valid training summary" in _error_line(capsys)
+
+
+def test_train_run_in_python_writes_the_folder_the_command_writes(run_dir, tmp_path):
+    """``chaos_naf.train_run`` is the command's training and writing: the same files, the same numbers."""
+    import chaos_naf
+    from chaos_naf.paper.files import dumps_json
+    from chaos_naf.paper.task import make_task
+
+    recorded = json.loads((run_dir / "summary.json").read_text())
+    config = Config.from_dict(recorded["config"])
+    summary = chaos_naf.train_run(config, recorded["seeds"], tmp_path / "run", task=make_task(config),
+                                  progress=False)
+    assert summary["files"] == recorded["files"]
+    assert (tmp_path / "run" / "progress.csv").read_text().splitlines()[0] == \
+        (run_dir / "progress.csv").read_text().splitlines()[0]
+    for key in ("mean", "ci99", "learners", "fixed_point", "region"):
+        assert json.loads(dumps_json(summary[key])) == recorded[key], key
+    history, again = np.load(run_dir / "history.npz"), np.load(tmp_path / "run" / "history.npz")
+    for key in history.files:
+        np.testing.assert_array_equal(history[key], again[key])

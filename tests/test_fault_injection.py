@@ -42,8 +42,8 @@ from chaos_naf.paper.region import BoxRegion
 from chaos_naf.paper.systems import ControlledMap, GumowskiMira
 from chaos_naf.runs import cli
 from chaos_naf.runs.cache import CacheWarning, cache_key, cached_train
-from chaos_naf.runs.run_folder import (RunFolderError, check_out_dir, foreign_content, path_inside,
-                                      recorded_files, write_run)
+from chaos_naf.runs.publishing import RunFolderError, check_out_dir, foreign_content, recorded_files
+from chaos_naf.runs.run_folder import path_inside, write_run
 
 from conftest import TINY
 
@@ -1202,9 +1202,9 @@ def test_names_no_filesystem_holds_or_no_output_can_show_are_one_line(name, comm
 
 
 def test_free_space_is_checked_against_the_runs_size_before_training(tmp_path, monkeypatch, capsys, no_training):
-    import chaos_naf.runs.run_folder as run_folder
+    import chaos_naf.runs.publishing as publishing
 
-    monkeypatch.setattr(run_folder.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 ** 9, 10 ** 9, 1000))
+    monkeypatch.setattr(publishing.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 ** 9, 10 ** 9, 1000))
     assert cli.main(["train", *TINY_TRAIN, "--out", str(tmp_path / "run")]) == 2
     assert "MiB free" in _error_line(capsys)
     assert os.listdir(tmp_path) == []

@@ -10,7 +10,8 @@ module                 what
 ``progress_log``       one CSV row per learner and behaviour while a run trains
 ``book``               the book's two 100-learner runs, defined once
 ``ablation``           ablations of the bias-removal method
-``outcomes``           the criteria (captures, precise) and intervals (t, Wilson)
+``outcomes``           the criteria (captures, precise) and intervals (t, Wilson), a summary's statistics
+``publishing``         a run put into its folder safely: checks of DIR, the lock, the renames
 ``run_folder``         the folder ``chaos-naf train`` writes and ``evaluate`` reads
 ``run_evaluation``     a run folder read back: its evaluation and its figures
 ``plotting``           the book's figure helpers

@@ -29,8 +29,8 @@ import numpy as np
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.config import ENGINES
 from ..paper.files import dumps_json
-from .run_folder import (RunFolderError, RunWriter, check_free_space, check_out_dir, check_path_text,
-                         load_controllers, path_inside, read_summary, run_size_estimate)
+from .publishing import RunFolderError, RunWriter, check_free_space, check_out_dir, check_path_text
+from .run_folder import load_controllers, path_inside, read_summary, run_size_estimate, train_into
 
 __all__ = ["main", "build_parser"]
 
@@ -505,36 +505,31 @@ def _cmd_train(args) -> int:
 def _train_into(run: RunWriter, args, build, seeds: list[int], system_name: str):
     """Estimate the region, train with the progress log in the run's temporary folder, and publish
     the run: ``(result, summary)``."""
-    from ..ours.methods import train
-    from .parallel import evaluations_on_cores
-    from .progress_log import CsvProgressLog, TensorBoardLog
+    from .progress_log import TensorBoardLog
 
     config, task = build()
     LOGGER.debug("config: %s", dumps_json(config.to_dict()))
-    progress_path = run.folder / "progress.csv"
-    try:
-        log = CsvProgressLog(progress_path, seeds)
-    except OSError as error:
-        raise CliError(f"cannot write the progress log {str(progress_path)!r}: {error}") from None
-    hooks = [log]
+    hooks = []
     if args.tensorboard is not None:
         try:
             hooks.append(TensorBoardLog(args.tensorboard, seeds))
         except OSError as error:
             raise CliError(f"--tensorboard {str(args.tensorboard)!r}: cannot write there ({error})") from None
         LOGGER.info("TensorBoard events in %s (tensorboard --logdir %s)", args.tensorboard, args.tensorboard)
-    print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} behaviours; "
-          f"progress: {os.path.relpath(progress_path)}", flush=True)
+
+    def started(path) -> None:
+        print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} "
+              f"behaviours; progress: {os.path.relpath(path)}", flush=True)
+
     # the compiled engine on every core; the reference engine's torch on one CPU thread, with the greedy
     # evaluations beside the training on more than one core (the same numbers; the progress log then
     # follows one behind). The bar only where stderr is a terminal.
     try:
-        result = train(config, seeds, task=task, progress=not args.quiet and sys.stderr.isatty(), hooks=hooks,
-                       evaluations=evaluations_on_cores(config, task.system))
+        return train_into(run, config, seeds, task, progress=not args.quiet and sys.stderr.isatty(), hooks=hooks,
+                          started=started)
     finally:
-        for hook in hooks[1:]:
+        for hook in hooks:
             hook.close()
-    return result, run.publish(result)
 
 
 def _cmd_evaluate(args) -> int:

@@ -3,6 +3,8 @@ each defined once.
 
 * :func:`mean_confidence_interval` — the Student-t interval of a mean (Fig. 6's band), NaN-aware;
 * :func:`share_confidence_interval` — the Wilson interval of a share of learners (inside [0, 1]);
+* :func:`aggregate` — the mean and 99 % interval of each metric over learners that a run's
+  summary reports (:func:`mean_and_interval`, :func:`share_and_interval` for shares of starts);
 * :data:`CAPTURE_SHARE`, :data:`PRECISION`, :func:`captures`, :func:`precise`, :func:`exact` — when
   a learner "captures" the state, when it is "precise" (1e-3) and "exact" (1e-9 with |u| < 1e-12):
   the criteria of chapters 5 and 6 and the ablations.
@@ -14,7 +16,8 @@ import numpy as np
 from ..paper.evaluation import true_fixed_points_or_none
 
 __all__ = ["mean_confidence_interval", "share_confidence_interval", "CAPTURE_SHARE", "PRECISION", "EXACT_DISTANCE",
-           "EXACT_INPUT", "captures", "precise", "exact", "precise_from_reference_start"]
+           "EXACT_INPUT", "captures", "precise", "exact", "precise_from_reference_start", "mean_and_interval",
+           "share_and_interval", "SHARE_METRICS", "aggregate"]
 
 #: A learner captures the state when its greedy loop ends in D from at least this share of starts.
 CAPTURE_SHARE = 0.9
@@ -102,3 +105,47 @@ def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
         t = stats.t.ppf(0.5 + confidence / 2.0, np.where(n > 1, n - 1, 1))
         half = np.where(n > 1, t * sem, np.nan)
     return mean, mean - half, mean + half
+
+
+def mean_and_interval(values) -> tuple[float, list | None, int]:
+    """NaN-aware mean and 99% t-interval of ``values``: (mean, [low, high] or None, count)."""
+    values = np.asarray([np.nan if v is None else v for v in values], dtype=float)
+    n = int(np.isfinite(values).sum())
+    mean, low, high = mean_confidence_interval(values, 0.99)
+    if n == 0:
+        return float("nan"), None, 0
+    return float(mean), (None if n < 2 else [float(low), float(high)]), n
+
+
+def share_and_interval(shares, trials: int) -> tuple[float, list | None, int]:
+    """A proportion over learners: the mean of ``shares`` (each learner's share of its ``trials``
+    starts, such as the capture fraction) and the 99 % Wilson interval of the share of all
+    (learner, start) pairs, which stays inside [0, 1] however few the learners: (mean, [low, high]
+    or None, count of finite shares)."""
+    values = np.asarray([np.nan if v is None else v for v in shares], dtype=float)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return float("nan"), None, 0
+    pairs = np.zeros(finite.size * int(trials), dtype=bool)
+    pairs[:int(np.rint(finite * trials).sum())] = True
+    _, low, high = share_confidence_interval(pairs, 0.99)
+    return float(finite.mean()), [low, high], int(finite.size)
+
+
+#: The metrics of a learner that are shares of its evaluation's starts.
+SHARE_METRICS = ("capture_fraction",)
+
+
+def aggregate(rows: list[dict], keys, trials: int | None = None) -> tuple[dict, dict, dict]:
+    """Mean, 99 % interval and count of finite values of each of ``keys`` over ``rows``: Student's
+    t-interval over the learners, but for a share of ``trials`` starts (:data:`SHARE_METRICS`,
+    when ``trials`` is given) the Wilson interval over the (learner, start) pairs
+    (:func:`share_and_interval`)."""
+    mean, ci, count = {}, {}, {}
+    for key in keys:
+        values = [row.get(key) for row in rows]
+        if trials is not None and key in SHARE_METRICS:
+            mean[key], ci[key], count[key] = share_and_interval(values, trials)
+        else:
+            mean[key], ci[key], count[key] = mean_and_interval(values)
+    return mean, ci, count

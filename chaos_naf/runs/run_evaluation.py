@@ -19,8 +19,9 @@ import numpy as np
 
 from ..ours.methods import Config
 from ..paper.files import dumps_json
-from .run_folder import (RunFolderError, aggregate, check_controllers_fit, check_evaluation_fits, load_controllers,
-                         read_summary, run_system_record)
+from .outcomes import aggregate
+from .publishing import RunFolderError
+from .run_folder import check_controllers_fit, check_evaluation_fits, load_controllers, read_summary, run_system_record
 
 __all__ = ["OpenRun", "open_run", "evaluate_controller", "evaluate", "EVALUATION_KEYS", "FIGURES", "capture_outcomes",
            "run_figures", "CAPTURE_TOLERANCE"]
