@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+import os
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -14,6 +15,9 @@ from .memo import computation, compute_all
 from .outcomes import (EXACT_DISTANCE, EXACT_INPUT, captures, exact, precise, precise_from_reference_start,
                        share_confidence_interval)
 from .parallel import default_workers, in_processes
+
+if TYPE_CHECKING:
+    from ..paper.algorithm import TrainingResult
 
 __all__ = ["ABLATIONS", "ablation_config", "ablation_row", "cached_ablation_row", "run_ablations", "training_config",
            "variant_result"]
@@ -47,7 +51,7 @@ def ablation_config(name: str, behaviours: int) -> Config:
     return ABLATIONS[name](behaviours)
 
 
-def ablation_row(result) -> dict:
+def ablation_row(result: TrainingResult) -> dict:
     """Per-variant figures: share of learners whose learned policy mu(s) captures the state (>= 90 %
     of random starts) after its first training, share whose final controller captures, that end
     within 1e-3 of a true fixed point with steady |u| < 1e-3 ("precise") and within 1e-9 with
@@ -78,8 +82,8 @@ def training_config(config: Config) -> Config:
     return config.replace(method="paper", restart_checks=())
 
 
-def variant_result(config: Config, seeds: Sequence[int], cache_dir="_cache", progress: bool = True,
-                   workers: int | None = None):
+def variant_result(config: Config, seeds: Sequence[int], cache_dir: str | os.PathLike | None = "_cache",
+                   progress: bool = True, workers: int | None = None) -> TrainingResult:
     """The TrainingResult of one variant, through the cache, trained on ``workers`` processes
     (default: every core; bitwise the one-process result, :func:`~chaos_naf.runs.cache.cached_train`).
 
@@ -119,8 +123,9 @@ def _as_row(arrays: dict) -> dict:
     return {key: float(value) if value.ndim == 0 else tuple(float(v) for v in value) for key, value in arrays.items()}
 
 
-def cached_ablation_row(name: str, seeds: Sequence[int], behaviours: int, cache_dir="_cache",
-                        progress: bool = True, workers: int | None = None) -> dict:
+def cached_ablation_row(name: str, seeds: Sequence[int], behaviours: int,
+                        cache_dir: str | os.PathLike | None = "_cache", progress: bool = True,
+                        workers: int | None = None) -> dict:
     """:func:`ablation_row` of one variant, stored as a whole (``{cache_dir}/ablation-row-{key}.npz``,
     :mod:`chaos_naf.runs.memo`): the probes and the final evaluations of a variant that only
     post-processes a stored training (:func:`variant_result`) are computed once, not at every
@@ -137,8 +142,9 @@ def _train_one(config: Config, seeds: list, cache_dir, progress: bool) -> None:
     cached_train(config, seeds, cache_dir, progress, workers=1)   # stored; nothing to send back
 
 
-def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int, cache_dir="_cache",
-                  progress: bool = True, workers: int | None = None) -> dict:
+def run_ablations(names: Sequence[str], seeds: Sequence[int], behaviours: int,
+                  cache_dir: str | os.PathLike | None = "_cache", progress: bool = True,
+                  workers: int | None = None) -> dict:
     """Every variant on the same seeds (:func:`cached_ablation_row`), as name → row, on
     ``workers`` processes (default: every core). With a cache, the trainings that the missing rows
     need (:func:`training_config`, each distinct one once) run side by side, one process each

@@ -2,7 +2,9 @@
 They train on every core available (:func:`~chaos_naf.runs.parallel.train_in_parallel`)."""
 from __future__ import annotations
 
+import os
 import time
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -11,6 +13,9 @@ from ..paper.algorithm import TrainingResult
 from ..paper.region import RegionEstimate, estimate_fixed_points
 from .cache import CACHE_LOG, cached_train
 from .memo import computation, compute_all, key_value, made_by_package, pickled_digest
+
+if TYPE_CHECKING:
+    from ..paper.systems import ControlledMap
 
 __all__ = ["BOOK_SEEDS", "paper_config", "improved_config", "paper_run", "improved_run", "cached_estimate",
            "ChapterClock"]
@@ -29,17 +34,17 @@ def improved_config() -> Config:
     return Config.for_method("bias-removal")
 
 
-def paper_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
+def paper_run(cache_dir: str | os.PathLike | None = "_cache", progress: bool = False) -> TrainingResult:
     """The paper's method for the 100 book learners (no progress output: the book's pages stay clean)."""
     return cached_train(paper_config(), BOOK_SEEDS, cache_dir, progress, workers=None)
 
 
-def improved_run(cache_dir="_cache", progress: bool = False) -> TrainingResult:
+def improved_run(cache_dir: str | os.PathLike | None = "_cache", progress: bool = False) -> TrainingResult:
     """Our ``bias-removal`` method for the 100 book learners."""
     return cached_train(improved_config(), BOOK_SEEDS, cache_dir, progress, workers=None)
 
 
-def cached_estimate(system, cache_dir="_cache", **options) -> RegionEstimate:
+def cached_estimate(system: ControlledMap, cache_dir: str | os.PathLike = "_cache", **options: Any) -> RegionEstimate:
     """:func:`~chaos_naf.paper.region.estimate_fixed_points` ``(system, **options)``, stored as
     ``{cache_dir}/estimate-{key}.npz`` (:mod:`chaos_naf.runs.memo`; the key: the pickled plant and
     the options): chapter 2 estimates the fixed point some ninety times, from up to 8·10^7 updates

@@ -37,7 +37,7 @@ import sysconfig
 import types
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
@@ -54,6 +54,9 @@ from ..paper.validation import check_seeds
 from .parallel import train_in_parallel
 from .provenance import PACKAGE, library_versions, source_digest, wing_sources
 from .result_arrays import check_result_arrays, result_from_arrays, result_to_arrays
+
+if TYPE_CHECKING:
+    from ..paper.systems import GumowskiMira
 
 __all__ = ["TRAINING_SOURCES", "CACHE_LOG", "cache_key", "cached_train", "cached_relearn", "CacheWarning", "UncacheableSystem",
            "ENTRY_FORMAT"]
@@ -489,8 +492,9 @@ def _load(path: Path, key: str, config: Config, seeds: list, system: ControlledM
 
 
 # -------------------------------------------------------------------------------- relearning
-def cached_relearn(result: TrainingResult, rows: Sequence[int], system, behaviours: int, *, seed_offset: int,
-                   cache_dir: str | os.PathLike | None = "_cache", progress: bool = False) -> list[RelearningStage]:
+def cached_relearn(result: TrainingResult, rows: Sequence[int], system: GumowskiMira, behaviours: int, *,
+                   seed_offset: int, cache_dir: str | os.PathLike | None = "_cache",
+                   progress: bool = False) -> list[RelearningStage]:
     """:func:`chaos_naf.ours.relearning.relearn` through the cache: one ``.npz`` file per call, whose
     key covers the training key of the stages' config and seeds, the new plant and the starting
     weights. A damaged entry is computed again (one :class:`CacheWarning`)."""

@@ -26,7 +26,8 @@ import copy
 import dataclasses
 import functools
 import json
-from typing import Sequence
+import os
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -38,6 +39,15 @@ from ..paper.evaluation import ClosedLoop, closed_loop, closed_loop_metrics, ran
 from .memo import (array_digest, compute_all, computation, key_value, made_by_package, pickled_digest,
                    system_description)
 from .parallel import default_workers
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ..ours.methods import Config
+    from ..paper.config import AlgorithmConfig
+    from ..paper.evaluation import ControlLaw
+    from ..paper.systems import ControlledMap
+    from ..paper.task import Task
 
 __all__ = ["SETTLE_WINDOW", "SETTLE_TOL", "evaluate_controllers", "probe_fixed_points", "cached_bank_over_starts",
            "cached_bank_loops", "cached_closed_loop", "evaluation_starts", "with_bias", "controllers_digest"]
@@ -71,8 +81,8 @@ def _evaluate(system, controllers, starts, steps, target) -> dict:
     return out
 
 
-def evaluate_controllers(system, groups: dict, starts, steps: int, cache_dir, *, target,
-                         workers: int = 1) -> dict:
+def evaluate_controllers(system: ControlledMap, groups: dict, starts: ArrayLike, steps: int,
+                         cache_dir: str | os.PathLike, *, target: ArrayLike, workers: int = 1) -> dict:
     """Per-learner outcomes of every group of stateless controllers in ``groups`` (name → E
     controllers, e.g. :meth:`SB3Actors.controllers` or :meth:`Controller.from_training`), each
     controller from the same ``starts`` (B, n) for ``steps`` steps: ``closed_loop_metrics``
@@ -110,7 +120,8 @@ PROBE_SETTINGS = ("probe_offsets", "probe_spacings", "probe_steps", "probe_preci
 PROBE_PIECE = 25
 
 
-def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: int = 1) -> dict:
+def probe_fixed_points(networks: dict, task: Task, probe_config: Config, cache_dir: str | os.PathLike,
+                       workers: int = 1) -> dict:
     """:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` of every network of
     ``networks`` (name → an :class:`~chaos_naf.ours.sb3.SB3Actors` or a NAF's
     :class:`~chaos_naf.paper.network.NAFEnsemble`, each with ``of_learners``) with the probe
@@ -143,7 +154,8 @@ def probe_fixed_points(networks: dict, task, probe_config, cache_dir, workers: i
     return found
 
 
-def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, cache_dir, **options) -> dict:
+def cached_bank_over_starts(system: ControlledMap, controllers: Sequence, starts: ArrayLike, steps: int,
+                            cache_dir: str | os.PathLike | None, **options: Any) -> dict:
     """:func:`~chaos_naf.ours.bank.bank_over_starts` ``(system, controllers, starts, steps,
     **options)``, stored as ``{cache_dir}/bank-loop-{key}.npz``: the same arrays, computed once.
 
@@ -159,7 +171,8 @@ def cached_bank_over_starts(system, controllers: Sequence, starts, steps: int, c
     return arrays
 
 
-def cached_bank_loops(loops: Sequence[dict], cache_dir, workers: int | None = None) -> list[dict]:
+def cached_bank_loops(loops: Sequence[dict], cache_dir: str | os.PathLike | None,
+                      workers: int | None = None) -> list[dict]:
     """:func:`cached_bank_over_starts` of every loop of ``loops`` (each the dict of its arguments:
     ``system``, ``controllers``, ``starts``, ``steps`` and the options), in order; the missing ones
     are computed in ``workers`` forked processes (None: every core), dearest first. The same arrays
@@ -180,7 +193,8 @@ def _one_loop(system, controllers, starts, steps, **options) -> dict:
     return dict(closed_loop(system, controllers[0], starts, steps, **options))
 
 
-def cached_closed_loop(system, controller, starts, steps: int, cache_dir, **options) -> ClosedLoop:
+def cached_closed_loop(system: ControlledMap, controller: ControlLaw, starts: ArrayLike, steps: int,
+                       cache_dir: str | os.PathLike | None, **options: Any) -> ClosedLoop:
     """:func:`~chaos_naf.paper.evaluation.closed_loop` ``(system, controller, starts, steps,
     **options)`` of one controller, stored as ``{cache_dir}/loop-{key}.npz`` with the key and the
     rules of :func:`cached_bank_over_starts`: the same :class:`ClosedLoop`, computed once."""
@@ -234,7 +248,7 @@ def _stored_loops(kind: str, run, requests: list, cache_dir, required: tuple, wo
     return results
 
 
-def evaluation_starts(task, config, count: int, seed: int) -> np.ndarray:
+def evaluation_starts(task: Task, config: AlgorithmConfig, count: int, seed: int) -> np.ndarray:
     """``count`` starts on the attractor (B, n) drawn as the trainer's evaluation draws them
     (:func:`~chaos_naf.paper.evaluation.random_starts`: uniform in the start box, ``start_burn_in``
     uncontrolled steps), from one generator of ``seed``: the same starts for every learner."""
@@ -242,7 +256,7 @@ def evaluation_starts(task, config, count: int, seed: int) -> np.ndarray:
                          config.start_burn_in)[0]
 
 
-def with_bias(controllers: Sequence[Controller], bias, precision: str) -> list[Controller]:
+def with_bias(controllers: Sequence[Controller], bias: ArrayLike, precision: str) -> list[Controller]:
     """The same controllers with ``bias`` (E, m) subtracted, evaluated in ``precision``."""
     return [Controller(c.params, c.mu_scale, c.region, bias=b, precision=precision)
             for c, b in zip(controllers, np.asarray(bias, dtype=float))]

@@ -29,7 +29,7 @@ import os
 import pickle
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -37,6 +37,9 @@ from .. import __version__
 from ..paper.files import read_npz_entry
 from .cache import CACHE_LOG, store_entry
 from .provenance import library_versions, source_digest, wing_sources
+
+if TYPE_CHECKING:
+    from ..paper.systems import ControlledMap
 
 __all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest",
            "system_description", "made_by_package", "pickled_digest", "key_value"]
@@ -51,7 +54,7 @@ _VERSIONS = {"chaos_naf": __version__,
              **library_versions(("numpy", "scipy", "torch", "numba", "llvmlite", "gymnasium", "stable-baselines3"))}
 
 
-def array_digest(arrays) -> str:
+def array_digest(arrays: Iterable[np.ndarray]) -> str:
     """sha256 of arrays: dtype, shape and bytes of each, in order."""
     digest = hashlib.sha256()
     for a in arrays:
@@ -61,18 +64,18 @@ def array_digest(arrays) -> str:
     return digest.hexdigest()
 
 
-def made_by_package(obj) -> bool:
+def made_by_package(obj: object) -> bool:
     """Whether ``obj`` is an instance of a class of this package, whose code every key covers (a
     class defined elsewhere, e.g. in a notebook, has code no key covers: its results are not stored)."""
     return type(obj).__module__.split(".")[0] == "chaos_naf"
 
 
-def pickled_digest(obj) -> str:
+def pickled_digest(obj: object) -> str:
     """sha256 of ``obj`` pickled: every parameter and every piece of state it holds."""
     return hashlib.sha256(pickle.dumps(obj, protocol=4)).hexdigest()
 
 
-def key_value(value):
+def key_value(value: Any) -> Any:
     """``value`` as JSON for a key: numpy arrays and scalars as lists and numbers, inf kept (as
     JSON's Infinity), nested containers converted throughout."""
     if isinstance(value, dict):
@@ -86,7 +89,7 @@ def key_value(value):
     return value
 
 
-def system_description(system) -> dict:
+def system_description(system: ControlledMap) -> dict:
     """A plant in a key: its class and its parameters (its code is the method wings', in every key)."""
     return {"class": f"{type(system).__module__}.{type(system).__qualname__}", "parameters": system.parameters()}
 
@@ -101,8 +104,8 @@ class Computation(NamedTuple):
     kind: str = ""                #: what it is, for the cache log
 
 
-def computation(kind: str, key_data: dict, compute: Callable[[], dict], cache_dir, *, cost: float = 1.0,
-                required: Sequence[str] = (), sources: Sequence[str] = ()) -> Computation:
+def computation(kind: str, key_data: dict, compute: Callable[[], dict], cache_dir: str | os.PathLike, *,
+                cost: float = 1.0, required: Sequence[str] = (), sources: Sequence[str] = ()) -> Computation:
     """The :class:`Computation` stored as ``{cache_dir}/{kind}-{key}.npz`` (see the module's text
     for what the key covers; ``sources``: package modules beyond the method wings that it runs)."""
     key = hashlib.sha256(json.dumps({"kind": kind, "data": key_data, "versions": _VERSIONS, "methods": _METHOD_DIGEST,

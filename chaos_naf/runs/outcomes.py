@@ -11,9 +11,16 @@ each defined once.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Iterable
+
 import numpy as np
 
 from ..paper.evaluation import true_fixed_points_or_none
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ..paper.systems import ControlledMap
 
 __all__ = ["mean_confidence_interval", "share_confidence_interval", "CAPTURE_SHARE", "PRECISION", "EXACT_DISTANCE",
            "EXACT_INPUT", "captures", "precise", "exact", "precise_from_reference_start", "mean_and_interval",
@@ -49,7 +56,7 @@ def exact(final: dict) -> np.ndarray:
     return precise(final, EXACT_DISTANCE, EXACT_INPUT)
 
 
-def precise_from_reference_start(final: dict, system, precision: float = PRECISION,
+def precise_from_reference_start(final: dict, system: ControlledMap, precision: float = PRECISION,
                                  steady_input: float | None = None) -> np.ndarray:
     """Per learner (E,): from the system's reference start (Fig. 7's x0) the state ends within
     ``precision`` of a true fixed point with a final |u| below ``steady_input`` (default ``precision``)."""
@@ -62,7 +69,7 @@ def precise_from_reference_start(final: dict, system, precision: float = PRECISI
     return (distance < precision) & (np.abs(final["paper_start_final_input"]).max(axis=1) < steady_input)
 
 
-def share_confidence_interval(flags, confidence: float = 0.99) -> tuple[float, float, float]:
+def share_confidence_interval(flags: ArrayLike, confidence: float = 0.99) -> tuple[float, float, float]:
     """Share of True in ``flags`` with its Wilson score interval (two-sided, ``confidence``).
 
     Returns ``(share, low, high)``. Unlike a t-interval on 0/1 values, the interval stays inside
@@ -81,7 +88,8 @@ def share_confidence_interval(flags, confidence: float = 0.99) -> tuple[float, f
     return float(flags.mean()), float(max(interval.low, 0.0)), float(min(interval.high, 1.0))
 
 
-def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
+def mean_confidence_interval(values: ArrayLike, confidence: float = 0.99,
+                             axis: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean and two-sided Student-t confidence interval of ``values`` along ``axis``, ignoring NaN.
 
     Returns ``(mean, low, high)``, arrays with ``axis`` removed. With ``n`` finite values the
@@ -107,7 +115,7 @@ def mean_confidence_interval(values, confidence: float = 0.99, axis: int = -1):
     return mean, mean - half, mean + half
 
 
-def mean_and_interval(values) -> tuple[float, list | None, int]:
+def mean_and_interval(values: Iterable[float | None]) -> tuple[float, list | None, int]:
     """NaN-aware mean and 99% t-interval of ``values``: (mean, [low, high] or None, count)."""
     values = np.asarray([np.nan if v is None else v for v in values], dtype=float)
     n = int(np.isfinite(values).sum())
@@ -117,7 +125,7 @@ def mean_and_interval(values) -> tuple[float, list | None, int]:
     return float(mean), (None if n < 2 else [float(low), float(high)]), n
 
 
-def share_and_interval(shares, trials: int) -> tuple[float, list | None, int]:
+def share_and_interval(shares: Iterable[float | None], trials: int) -> tuple[float, list | None, int]:
     """A proportion over learners: the mean of ``shares`` (each learner's share of its ``trials``
     starts, such as the capture fraction) and the 99 % Wilson interval of the share of all
     (learner, start) pairs, which stays inside [0, 1] however few the learners: (mean, [low, high]
@@ -136,7 +144,7 @@ def share_and_interval(shares, trials: int) -> tuple[float, list | None, int]:
 SHARE_METRICS = ("capture_fraction",)
 
 
-def aggregate(rows: list[dict], keys, trials: int | None = None) -> tuple[dict, dict, dict]:
+def aggregate(rows: list[dict], keys: Iterable[str], trials: int | None = None) -> tuple[dict, dict, dict]:
     """Mean, 99 % interval and count of finite values of each of ``keys`` over ``rows``: Student's
     t-interval over the learners, but for a share of ``trials`` starts (:data:`SHARE_METRICS`,
     when ``trials`` is given) the Wilson interval over the (learner, start) pairs

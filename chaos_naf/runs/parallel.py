@@ -26,7 +26,7 @@ import multiprocessing
 import os
 import signal
 import time
-from typing import Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays, split_arrays
 
+if TYPE_CHECKING:
+    from ..paper.systems import ControlledMap
+
 __all__ = ["train_in_parallel", "default_workers", "EvaluationProcess", "evaluations_on_cores", "in_processes"]
 
 
@@ -50,7 +53,7 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def evaluations_on_cores(config: Config, system):
+def evaluations_on_cores(config: Config, system: ControlledMap) -> type[EvaluationProcess] | None:
     """How a training of ``config`` on ``system`` in this process best computes its greedy
     evaluations: on the reference engine, :class:`EvaluationProcess` where this process may use more
     than one core; else None (in this process: the compiled engine's kernels use every core)."""
@@ -309,7 +312,7 @@ def train_in_parallel(config: Config, seeds: Sequence[int], *, workers: int | No
     return result
 
 
-def in_processes(function, arguments: list, workers: int | None = None) -> list:
+def in_processes(function: Callable[..., object], arguments: list, workers: int | None = None) -> list:
     """``function(*a)`` for every ``a`` of ``arguments``, in forked processes: one each, or at most
     ``workers``, which take the arguments in their order (put the dearest first)."""
     processes = len(arguments) if workers is None else min(workers, len(arguments))

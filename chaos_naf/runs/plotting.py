@@ -6,12 +6,24 @@ that chapters can compose panels; without one it makes a new figure.
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
 from ..paper.evaluation import grid_over_region
 from .outcomes import mean_confidence_interval
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.legend import Legend
+    from matplotlib.typing import ColorType
+    from numpy.typing import ArrayLike
+
+    from ..ours.sb3 import SB3Actors
+    from ..paper.controller import Controller
+    from ..paper.network import NAFEnsemble
+    from ..paper.region import BoxRegion
 
 __all__ = ["book_style", "BOOK_DPI", "TEXT_WIDTH_INCHES", "legend", "plot_attractor", "plot_region",
            "plot_learning_curve", "plot_mean_and_interval", "plot_time_response", "plot_control_map",
@@ -48,7 +60,7 @@ def _new_axes(ax=None, figsize=(5.0, 4.0)):
     return fig, ax
 
 
-def legend(ax, marker_size: float = 20.0, **options):
+def legend(ax: Axes, marker_size: float = 20.0, **options: Any) -> Legend:
     """``ax.legend(**options)`` with scatter markers enlarged to ``marker_size`` (points²), so that
     the tiny dots of an attractor stay visible in the legend. Returns the Legend."""
     from matplotlib.collections import PathCollection
@@ -61,8 +73,8 @@ def legend(ax, marker_size: float = 20.0, **options):
     return result
 
 
-def plot_region(region, ax=None, *, transformed: bool = False, label: str | None = "region $D$",
-                **style):
+def plot_region(region: BoxRegion, ax: Axes | None = None, *, transformed: bool = False,
+                label: str | None = "region $D$", **style: Any) -> Figure:
     """Draw the box D of Fig. 1 (or D' = D - x_hat_f with ``transformed=True``) as a dashed
     rectangle (``style`` overrides the Rectangle's keywords). Returns the Figure."""
     from matplotlib.patches import Rectangle
@@ -80,8 +92,9 @@ def plot_region(region, ax=None, *, transformed: bool = False, label: str | None
     return fig
 
 
-def plot_attractor(points, kept=None, region=None, fixed_point=None, ax=None, *,
-                   max_points: int = 400_000, point_size: float = 0.05, kept_size: float = 4.0):
+def plot_attractor(points: ArrayLike, kept: ArrayLike | None = None, region: BoxRegion | None = None,
+                   fixed_point: ArrayLike | None = None, ax: Axes | None = None, *,
+                   max_points: int = 400_000, point_size: float = 0.05, kept_size: float = 4.0) -> Figure:
     """Fig. 5 (and, with ``region``, Fig. 1): uncontrolled states ``points`` (N, 2) in grey, the kept
     states of Eq. (2) ``kept`` (L, 2) in orange, the box D and a marker at ``fixed_point``.
 
@@ -111,8 +124,8 @@ def plot_attractor(points, kept=None, region=None, fixed_point=None, ax=None, *,
     return fig
 
 
-def plot_learning_curve(curves, confidence: float = 0.99, ax=None, label: str | None = None,
-                        color=None):
+def plot_learning_curve(curves: ArrayLike, confidence: float = 0.99, ax: Axes | None = None,
+                        label: str | None = None, color: ColorType | None = None) -> Figure:
     """Fig. 6: ``curves`` of shape (M, E) (behaviours × learners); the mean over learners as a line
     and the Student-t ``confidence`` interval as a band, both ignoring NaN. A 1-D array is one
     learner (no band). Behaviours are numbered from 1 on the horizontal axis. Returns the Figure."""
@@ -127,8 +140,9 @@ def plot_learning_curve(curves, confidence: float = 0.99, ax=None, label: str | 
     return plot_mean_and_interval(mean, low, high, confidence, ax=ax, label=label, color=color)
 
 
-def plot_mean_and_interval(mean, low=None, high=None, confidence: float = 0.99, ax=None,
-                           label: str | None = None, color=None):
+def plot_mean_and_interval(mean: ArrayLike, low: ArrayLike | None = None, high: ArrayLike | None = None,
+                           confidence: float = 0.99, ax: Axes | None = None, label: str | None = None,
+                           color: ColorType | None = None) -> Figure:
     """Fig. 6 from numbers already reduced: the mean learning curve ``mean`` (M,) as a line and its
     ``confidence`` interval ``[low, high]`` (M,) as a band (None, or NaN entries: no band there),
     e.g. the ``learning_curve`` of a run's summary.json. Behaviours are numbered from 1. Returns the
@@ -166,7 +180,9 @@ def _one_series(name: str, values) -> np.ndarray:
     return values.reshape(values.shape[0], values.shape[-1])
 
 
-def plot_time_response(trajectory, inputs, region=None, *, labels=("$x_k$", "$y_k$"), axes=None):
+def plot_time_response(trajectory: ArrayLike, inputs: ArrayLike, region: BoxRegion | None = None, *,
+                       labels: Sequence[str] = ("$x_k$", "$y_k$"),
+                       axes: Sequence[Axes] | np.ndarray | None = None) -> Figure:
     """Fig. 7: the states ``trajectory`` (K+1, n) and the inputs ``inputs`` (K, m) against k, one
     panel per state component and one for u. Leading or trailing unit axes (e.g. a single learner
     and start of :func:`chaos_naf.simulate`) are squeezed. With ``region`` the bounds of D
@@ -229,9 +245,10 @@ def _control_values(controller: Callable | object, grid: np.ndarray, learner: in
     return values
 
 
-def plot_control_map(controller_or_function, region, points: int = 101, mark=None, ax=None, *,
+def plot_control_map(controller_or_function: Controller | NAFEnsemble | SB3Actors | Callable[[np.ndarray], ArrayLike],
+                     region: BoxRegion, points: int = 101, mark: ArrayLike | None = None, ax: Axes | None = None, *,
                      learner: int = 0, cmap: str = "coolwarm", vmax: float | None = None,
-                     colorbar_label: str = "$u = \\mu(s)$"):
+                     colorbar_label: str = "$u = \\mu(s)$") -> Figure:
     """Fig. 8: the control input over D' as a colour map on a ``points`` × ``points`` grid.
 
     ``controller_or_function`` is a :class:`~chaos_naf.paper.controller.Controller` (its ``policy``,
@@ -279,7 +296,8 @@ CAPTURE_OUTCOMES = ((0, "leaves $D$ (or diverges)", "0.88"), (1, "ends in $D$", 
                     (2, "ends within tolerance of a true fixed point", "tab:green"))
 
 
-def plot_capture_map(outcome, region, mark=None, ax=None, *, title: str | None = None):
+def plot_capture_map(outcome: ArrayLike, region: BoxRegion, mark: ArrayLike | None = None, ax: Axes | None = None, *,
+                     title: str | None = None) -> Figure:
     """The starts of a grid over D by their outcome after K closed-loop steps (the basins figure of
     chapter 7): ``outcome`` of shape (P, P) for a map of two states (rows: y, columns: x, over D in
     the map's coordinates) or (P,) for one, holding the codes of :data:`CAPTURE_OUTCOMES` (0 leaves

@@ -101,7 +101,7 @@ class CsvProgressLog(_BehaviourRows):
     ``fsync``: force each behaviour's rows to disk, not only to the operating system. It only
     writes, so training need not wait for it (``may_change_learners`` is False)."""
 
-    def __init__(self, path, seeds: Sequence[int] | None = None, *, fsync: bool = True):
+    def __init__(self, path: str | os.PathLike, seeds: Sequence[int] | None = None, *, fsync: bool = True):
         super().__init__(seeds)
         self.path = Path(path)
         self.fsync = bool(fsync)
@@ -148,7 +148,7 @@ class TensorBoardLog(_BehaviourRows):
     ``bias-removal`` (stage k >= 1) writes ``stage_k/RECORD/learner_i``. NaN (no TD loss yet) is
     written as NaN. :meth:`close` when the run ends."""
 
-    def __init__(self, logdir, seeds: Sequence[int] | None = None):
+    def __init__(self, logdir: str | os.PathLike, seeds: Sequence[int] | None = None):
         super().__init__(seeds)
         from torch.utils.tensorboard import SummaryWriter
 
@@ -168,7 +168,7 @@ class TensorBoardLog(_BehaviourRows):
         self.writer.close()
 
 
-def read_progress(path) -> dict:
+def read_progress(path: str | os.PathLike) -> dict:
     """A progress CSV as columns: name -> numpy array (ints for the first five, floats after)."""
     with open(path, newline="") as file:
         rows = list(csv.DictReader(file))

@@ -46,6 +46,7 @@ import stat
 import threading
 import time
 from pathlib import Path, PurePosixPath
+from typing import Callable, Iterator
 
 from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, read_regular_file
 
@@ -174,7 +175,7 @@ def _target(out) -> Path:
     return real
 
 
-def tree(folder: Path, below: str = ""):
+def tree(folder: Path, below: str = "") -> Iterator[tuple[str, os.DirEntry]]:
     """``(relative path, os.DirEntry)`` of everything under ``folder``, by name, each folder just
     before what it holds (a consumer that stops there reads no further); links are not followed."""
     with os.scandir(folder / below if below else folder) as scan:
@@ -194,7 +195,7 @@ def _is_clean_relative(name) -> bool:
     return not path.is_absolute() and path.as_posix() == name and all(part not in (".", "..") for part in path.parts)
 
 
-def recorded_files(folder) -> set[str] | None:
+def recorded_files(folder: str | os.PathLike) -> set[str] | None:
     """The files a run folder records as its own: the ``files`` of its ``summary.json`` (which
     lists itself). None when ``folder`` holds no such summary (a regular file of at most
     :data:`MAX_SUMMARY_BYTES`, of :data:`SUMMARY_FORMAT`, listing clean relative paths)."""
@@ -211,7 +212,7 @@ def recorded_files(folder) -> set[str] | None:
     return set(files) if "summary.json" in files else None
 
 
-def foreign_content(folder) -> str | None:
+def foreign_content(folder: str | os.PathLike) -> str | None:
     """None when ``folder`` is empty, or is a run folder holding nothing but files its summary
     records (:func:`recorded_files`: regular files, not links) and the folders they are in, at any
     depth; else what it holds besides, as words for an error line."""
@@ -240,7 +241,7 @@ def foreign_content(folder) -> str | None:
     return None
 
 
-def check_out_dir(out, overwrite: bool) -> Path:
+def check_out_dir(out: str | os.PathLike, overwrite: bool) -> Path:
     """Refuse (:class:`RunFolderError`, one line) an output folder that cannot take a run, before
     anything is trained: see the module's docstring. Removes stale temporary siblings of the same
     target and returns the absolute path the run will be written to."""
@@ -552,7 +553,7 @@ class RunWriter:
     interruption), it also removes the temporary folder and the parents it made, and keeps the
     progress log, if there is one, as ``OUT.progress-TIME-PID.csv`` (:attr:`kept`)."""
 
-    def __init__(self, out, *, overwrite: bool = True):
+    def __init__(self, out: str | os.PathLike, *, overwrite: bool = True):
         self.out = _target(out)
         self.overwrite = bool(overwrite)
         self.folder: Path | None = None
@@ -591,7 +592,8 @@ class RunWriter:
         self._end(failed=not self._handed_over)
         return False
 
-    def publish(self, write, keep=None) -> dict:
+    def publish(self, write: Callable[[Path], dict],
+                keep: Callable[[Path, Path], Path | None] | None = None) -> dict:
         """``write(folder)`` writes the run into the temporary folder (with the files already
         there, such as the progress log) and returns its summary; the folder is then moved into
         place. Returns the summary. Where ``write`` raises ``OSError`` (the disk fills), ``keep(folder,
@@ -628,7 +630,7 @@ class RunWriter:
                     folder.rmdir()
 
 
-def check_free_space(out, needed: int) -> None:
+def check_free_space(out: str | os.PathLike, needed: int) -> None:
     """Refuse (:class:`RunFolderError`) a run whose folder would not fit twice (the temporary
     folder, then the controllers kept should writing fail) in the free space of the filesystem
     that holds ``out``, before training."""

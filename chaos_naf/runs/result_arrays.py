@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -108,7 +109,7 @@ def result_from_arrays(arrays: dict, config: Config, task: Task) -> TrainingResu
                 trained_seeds=[int(s) for s in meta["trained_seeds"]], **optional)
 
 
-def merge_arrays(parts) -> dict:
+def merge_arrays(parts: Sequence[dict]) -> dict:
     """The arrays of consecutive chunks of learners as the arrays of one run: per-learner records
     concatenated along the learner axis (axis 1 of histories (M, E), axis 0 otherwise)."""
     merged = {}

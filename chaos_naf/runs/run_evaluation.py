@@ -14,6 +14,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,12 @@ from ..paper.files import dumps_json
 from .outcomes import aggregate
 from .publishing import RunFolderError
 from .run_folder import check_controllers_fit, check_evaluation_fits, load_controllers, read_summary, run_system_record
+
+if TYPE_CHECKING:
+    from ..paper.controller import Controller
+    from ..paper.evaluation import ControlLaw
+    from ..paper.region import BoxRegion
+    from ..paper.systems import ControlledMap
 
 __all__ = ["OpenRun", "open_run", "evaluate_controller", "evaluate", "EVALUATION_KEYS", "FIGURES", "capture_outcomes",
            "run_figures", "CAPTURE_TOLERANCE"]
@@ -46,7 +53,7 @@ class OpenRun:
     system: object
 
 
-def open_run(folder) -> OpenRun:
+def open_run(folder: str | os.PathLike) -> OpenRun:
     """Read the run folder ``folder``: every controller file from inside it, the summary checked
     against them and the system rebuilt from their records. One-line :class:`RunFolderError`
     otherwise."""
@@ -70,7 +77,7 @@ def open_run(folder) -> OpenRun:
     return OpenRun(folder, summary, controllers, config, system)
 
 
-def evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> dict:
+def evaluate_controller(controller: Controller, system: ControlledMap, starts: np.ndarray, steps: int) -> dict:
     """Greedy metrics from the system's reference start (x0 = [0.2, 1.8], Fig. 7) and from
     ``starts`` (B, n) for one controller, through the package's one closed-loop engine."""
     from ..paper.evaluation import closed_loop, closed_loop_metrics, true_fixed_points_or_none
@@ -99,7 +106,7 @@ def evaluate_controller(controller, system, starts: np.ndarray, steps: int) -> d
     return row
 
 
-def evaluate(run_dir, starts: int = 16, seed: int = 12345, steps: int | None = None) -> dict:
+def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, steps: int | None = None) -> dict:
     """Run every controller of the run folder ``run_dir`` greedily from the system's reference start
     (x0 = [0.2, 1.8] for the paper's map) and from ``starts`` random starts on the attractor (drawn
     with ``seed``), for ``steps`` steps each (None: the training's K). Returns what
@@ -169,7 +176,8 @@ def _curve_from_summary(run: OpenRun) -> tuple[list, list | None, list | None]:
     return tuple(columns)
 
 
-def capture_outcomes(controller, system, region, points: int, steps: int) -> np.ndarray:
+def capture_outcomes(controller: ControlLaw, system: ControlledMap, region: BoxRegion, points: int,
+                     steps: int) -> np.ndarray:
     """The outcome codes of :data:`~chaos_naf.runs.plotting.CAPTURE_OUTCOMES` for the starts of a
     ``points`` × ``points`` grid over ``region`` (``points`` for a map of one state) after ``steps``
     closed-loop steps: 0 the final state is outside D, 1 in D, 2 within :data:`CAPTURE_TOLERANCE`

@@ -15,15 +15,21 @@ the same as any NAF learner's. Missing learners are trained in forked worker pro
 from __future__ import annotations
 
 import functools
+import os
 import time
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 
 from ..ours.sb3 import SB3Actors, sb3_settings, train_learner
 from .memo import compute_all, computation, system_description
 from .outcomes import captures, exact, precise, share_confidence_interval
+
+if TYPE_CHECKING:
+    from ..paper.config import AlgorithmConfig
+    from ..paper.task import Task
+    from .memo import Computation
 
 __all__ = ["Row", "SB3Run", "learner_computation", "train_rows", "outcome_row", "comparison_table"]
 
@@ -60,7 +66,8 @@ class SB3Run:
         return self.row.transitions * len(self.row.seeds) / float(self.cpu_s.sum())
 
 
-def learner_computation(row: Row, seed: int, config, task, cache_dir):
+def learner_computation(row: Row, seed: int, config: AlgorithmConfig, task: Task,
+                        cache_dir: str | os.PathLike) -> Computation:
     """The cached computation of one SB3 learner of ``row`` with ``seed``."""
     key = {"algorithm": row.algorithm, "settings": row.settings, "config": config.fingerprint(),
            "system": system_description(task.system), "region": [list(task.region.low), list(task.region.high)],
@@ -80,7 +87,8 @@ def _train(algorithm, settings, config, task, seed, transitions, checkpoints) ->
     return arrays
 
 
-def train_rows(rows: Sequence[Row], config, task, cache_dir, workers: int = 1) -> dict[Row, SB3Run]:
+def train_rows(rows: Sequence[Row], config: AlgorithmConfig, task: Task, cache_dir: str | os.PathLike,
+               workers: int = 1) -> dict[Row, SB3Run]:
     """Every learner of ``rows``, read from ``cache_dir`` or trained (in ``workers`` processes, the
     dearest first: SB3's defaults update once per transition). A learner's result does not depend
     on ``workers``; ``cpu_s`` records its CPU seconds, the wall time of an idle core."""
