@@ -325,3 +325,26 @@ def test_train_run_in_python_writes_the_folder_the_command_writes(run_dir, tmp_p
     history, again = np.load(run_dir / "history.npz"), np.load(tmp_path / "run" / "history.npz")
     for key in history.files:
         np.testing.assert_array_equal(history[key], again[key])
+
+
+def test_the_flags_that_set_config_fields_come_from_one_table_with_the_fields_docstrings(capsys):
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(Config)}
+    assert {flag.field for flag in cli.CONFIG_FLAGS} <= fields
+    assert len({flag.field for flag in cli.CONFIG_FLAGS}) == len(cli.CONFIG_FLAGS)
+    help_texts = cli.field_help()
+    for flag in cli.CONFIG_FLAGS:
+        assert help_texts[flag.field] and "``" not in help_texts[flag.field], flag.field
+    assert cli.main(["train", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for flag in cli.CONFIG_FLAGS:
+        shown = flag.flag if flag.field != "region_seed" else "--region-seed"
+        assert shown in text and " ".join(help_texts[flag.field].split()[:4]) in text, flag.field
+    # every flag of the table reaches the config
+    argv = ["train", "--out", "OUT", "--sigma", "0.3", "--half-width", "0.7", "--engine", "reference",
+            "--clip-td", "none", "--p", "inf"]
+    args = cli.build_parser().parse_args(argv)
+    config = cli._config_from(args)
+    assert (config.ou_sigma, config.region_half_width, config.engine, config.td_target_clip, config.p) == \
+        (0.3, 0.7, "reference", None, np.inf)

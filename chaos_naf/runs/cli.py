@@ -14,15 +14,17 @@ notes (INFO) by default, also details (DEBUG) with ``-v``, warnings and errors o
 from __future__ import annotations
 
 import argparse
+import functools
 import contextlib
 import logging
 import math
 import os
+import re
 import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -132,18 +134,101 @@ def _grid(text: str) -> int:
 
 
 # ------------------------------------------------------------------------------------------ parser
+class _ConfigFlag(NamedTuple):
+    """A flag that sets one field of :class:`Config`: its help is the field's own docstring."""
+
+    field: str
+    flag: str
+    type: Callable
+    metavar: str | None = None
+    group: str = "learning"       #: "learning" (train) or "region" (train and estimate)
+
+
+#: Every field of ``Config`` the command line sets, in the order of ``--help``: the one list the
+#: parser and :func:`_config_from` read. ``--episodes/-M`` (``behaviours``) and the method are
+#: flags of their own, above.
+CONFIG_FLAGS = (
+    _ConfigFlag("ou_sigma", "--sigma", _nonnegative, "SIGMA"),
+    _ConfigFlag("ou_theta", "--theta", _positive, "THETA"),
+    _ConfigFlag("td_target_clip", "--clip-td", _clip, "C"),
+    _ConfigFlag("steps_per_behaviour", "--steps-per-behaviour", _positive_int, "K"),
+    _ConfigFlag("update_interval", "--update-interval", _positive_int, "KP"),
+    _ConfigFlag("updates_per_round", "--updates-per-round", _positive_int, "I"),
+    _ConfigFlag("learning_rate", "--learning-rate", _positive),
+    _ConfigFlag("batch_size", "--batch-size", _positive_int),
+    _ConfigFlag("gamma", "--gamma", _finite),
+    _ConfigFlag("eval_starts", "--eval-starts", _positive_int),
+    _ConfigFlag("final_eval_starts", "--final-eval-starts", _positive_int),
+    _ConfigFlag("probe_steps", "--probe-steps", _positive_int),
+    _ConfigFlag("retrain_attempts", "--retrain-attempts", _nonnegative_int, "A"),
+    _ConfigFlag("device", "--device", str),
+    _ConfigFlag("engine", "--engine", str, "{" + ",".join(ENGINES) + "}"),
+    _ConfigFlag("eps", "--eps", _positive, None, "region"),
+    _ConfigFlag("p", "--p", _norm, "{1,2,inf}", "region"),
+    _ConfigFlag("region_seed", "--region-seed", _nonnegative_int, "SEED", "region"),
+    _ConfigFlag("observe_initial", "--observe-initial", _positive_int, None, "region"),
+    _ConfigFlag("observe_steps", "--observe-steps", _positive_int, None, "region"),
+    _ConfigFlag("region_half_width", "--half-width", _positive, "H", "region"),
+)
+
+
+@functools.lru_cache(maxsize=None)
+def field_help() -> dict:
+    """Each ``Config`` field's docstring (the string below it in the class body), first sentence,
+    as plain text: the help of its flag."""
+    import ast
+    import inspect
+    import textwrap
+
+    texts = {}
+    for cls in reversed(Config.__mro__[:-1]):
+        body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+        for node, after in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                    and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+                texts[node.target.id] = _plain_text(after.value.value)
+    return texts
+
+
+#: Words before a full stop that does not end a sentence ("Sec. IV", "Eq. 2").
+_ABBREVIATIONS = ("Sec", "Eq", "Eqs", "Fig", "Figs", "e.g", "i.e", "cf", "vs")
+
+
+def _plain_text(docstring: str) -> str:
+    """The first sentence of an RST docstring, roles and literals as plain text."""
+    text = " ".join(docstring.split())
+    text = re.sub(r":[a-z]+:`~?(?:[\w.]+\.)?([^`]+)`", r"\1", text)
+    text = text.replace("``", "")
+    for match in re.finditer(r"\. (?=[A-Z])", text):
+        if not text[:match.start()].endswith(_ABBREVIATIONS):
+            text = text[:match.start()]
+            break
+    return text.rstrip(".").replace("%", "%%")
+
+
+def _default_text(field: str) -> str:
+    """`` (default V; method: W)``: the field's default and the methods that set it otherwise."""
+    def shown(value):
+        return "none" if value is None else value
+
+    methods = "".join(f"; {name}: {shown(values[field])}" for name, values in METHOD_SETTINGS.items()
+                      if field in values)
+    return f" (default {shown(getattr(Config, field))}{methods})"
+
+
+def _add_config_flags(parser: argparse.ArgumentParser, group_name: str, title: str, *, seed_flag: str | None = None):
+    group = parser.add_argument_group(title)
+    for flag in CONFIG_FLAGS:
+        if flag.group != group_name:
+            continue
+        name = seed_flag if flag.field == "region_seed" and seed_flag else flag.flag
+        extra = {"choices": ENGINES} if flag.field == "engine" else {}
+        group.add_argument(name, dest=flag.field, type=flag.type, metavar=flag.metavar, default=_UNSET,
+                           help=field_help().get(flag.field, flag.field) + _default_text(flag.field), **extra)
+
+
 def _add_region_options(parser: argparse.ArgumentParser, seed_flag: str) -> None:
-    group = parser.add_argument_group("region estimation (Sec. II)")
-    group.add_argument("--eps", type=_positive, help="epsilon of Eq. (2) (paper: 0.02)")
-    group.add_argument("--p", type=_norm, metavar="{1,2,inf}", help="the l_p norm of Eq. (2) (paper: 1)")
-    group.add_argument(seed_flag, dest="region_seed", type=_nonnegative_int, metavar="SEED",
-                       help="seed of the uncontrolled observations (default 0)")
-    group.add_argument("--observe-initial", type=_positive_int,
-                       help=f"uncontrolled behaviours observed (default {Config.observe_initial})")
-    group.add_argument("--observe-steps", type=_positive_int,
-                       help=f"steps per uncontrolled behaviour (default {Config.observe_steps})")
-    group.add_argument("--half-width", dest="region_half_width", type=_positive, metavar="H",
-                       help=f"half-width of the box D, infinity norm (default {Config.region_half_width})")
+    _add_config_flags(parser, "region", "region estimation (Sec. II)", seed_flag=seed_flag)
 
 
 def _verbosity_options(quiet_help: str) -> argparse.ArgumentParser:
@@ -228,35 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "behaviour) as TensorBoard events in LOGDIR (made if missing; needs the "
                             "tensorboard package: pip install tensorboard); view with tensorboard --logdir "
                             "LOGDIR")
-    learning = train.add_argument_group("learning (Sec. IV; defaults are the paper's)")
-    learning.add_argument("--sigma", dest="ou_sigma", type=_nonnegative, metavar="SIGMA",
-                          help=f"OU noise scale sigma (default {Config.ou_sigma})")
-    learning.add_argument("--theta", dest="ou_theta", type=_positive, metavar="THETA", help=f"OU rate theta (default {Config.ou_theta})")
-    learning.add_argument("--clip-td", dest="td_target_clip", type=_clip, metavar="C", default=_UNSET,
-                          help="clip TD targets to <= C, or 'none' (paper: none)")
-    learning.add_argument("--steps-per-behaviour", type=_positive_int, metavar="K",
-                          help=f"K, transitions per behaviour (default {Config.steps_per_behaviour})")
-    learning.add_argument("--update-interval", type=_positive_int, metavar="KP",
-                          help=f"k_p (default {Config.update_interval})")
-    learning.add_argument("--updates-per-round", type=_positive_int, metavar="I",
-                          help=f"I (default {Config.updates_per_round})")
-    learning.add_argument("--learning-rate", type=_positive, help=f"Adam step size (default {Config.learning_rate})")
-    learning.add_argument("--batch-size", type=_positive_int, help=f"minibatch size N (default {Config.batch_size})")
-    learning.add_argument("--gamma", type=_finite, help=f"discount rate (default {Config.gamma})")
-    learning.add_argument("--eval-starts", type=_positive_int,
-                          help=f"greedy starts per learner after each behaviour (default {Config.eval_starts})")
-    learning.add_argument("--final-eval-starts", type=_positive_int,
-                          help=f"greedy starts of the final evaluation (default {Config.final_eval_starts})")
-    learning.add_argument("--probe-steps", type=_positive_int,
-                          help=f"bias-removal: steps per closed-loop probe (default {Config.probe_steps})")
-    learning.add_argument("--retrain-attempts", type=_nonnegative_int, metavar="A",
-                          help="bias-removal: retrainings of a learner that fails its self-check "
-                               f"(default {METHOD_SETTINGS.get('bias-removal', {}).get('retrain_attempts', 0)})")
-    learning.add_argument("--device", help="torch device: cpu (default) or cuda")
-    learning.add_argument("--engine", choices=ENGINES,
-                          help="what computes Algorithm 1: compiled (default; numba, every core, the maps the "
-                               "package ships on the CPU) or reference (the torch implementation it is checked "
-                               "against; other numbers, the same distribution)")
+    _add_config_flags(train, "learning", "learning (Sec. IV; defaults are the paper's, a method's settings above)")
     _add_region_options(train, "--region-seed")
 
     evaluate = commands.add_parser("evaluate", help="run the controllers of a training folder greedily",
@@ -301,19 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _config_from(args, base: dict | None = None, recorded: dict | None = None, **fixed) -> Config:
     """The config of the flags given: the method's settings, then ``base`` (a system's settings),
     then the flags. With ``recorded`` (a summary's config), that config, then the flags."""
-    fields = ("eps", "p", "region_seed", "observe_initial", "observe_steps", "region_half_width", "ou_sigma",
-              "ou_theta", "steps_per_behaviour", "update_interval", "updates_per_round", "learning_rate",
-              "batch_size", "gamma", "eval_starts", "final_eval_starts", "probe_steps", "retrain_attempts",
-              "device", "engine")
     changes = {k: v for k, v in fixed.items() if v is not None}
     method = changes.pop("method", "paper")
-    for name in fields:
-        value = getattr(args, name, None)
-        if value is not None:
-            changes[name] = value
-    clip = getattr(args, "td_target_clip", _UNSET)
-    if clip is not _UNSET:
-        changes["td_target_clip"] = clip
+    for flag in CONFIG_FLAGS:
+        value = getattr(args, flag.field, _UNSET)
+        if value is not _UNSET:
+            changes[flag.field] = value
     try:
         if recorded is not None:
             return Config.from_dict({**recorded, **changes})
