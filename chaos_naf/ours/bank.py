@@ -7,7 +7,7 @@ common use: every controller of a list from the same starts, results per control
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -17,6 +17,11 @@ from ..paper.network import numpy_policy
 from ..paper.validation import check_states
 from .baselines import DelayedFeedbackController, OGYController
 from .robustness import perturbed_closed_loop
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ..paper.systems import ControlledMap
 
 __all__ = ["ControllerBank", "bank_over_starts"]
 
@@ -147,7 +152,7 @@ class ControllerBank:
             raise ValueError(f"{len(x)} states do not split into {self.size} equal blocks")
         return x.reshape(self.size, -1, self.state_dim)
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: np.ndarray) -> None:
         """Reset every stateful member with its own block of ``x0`` (E·B, n)."""
         blocks = self._blocks(x0)
         if self._kind == "dfc":
@@ -157,7 +162,7 @@ class ControllerBank:
             if controller.stateful:
                 controller.reset(block)
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: np.ndarray) -> np.ndarray:
         blocks = self._blocks(x)
         E, B, n = blocks.shape
         if self._kind == "dfc":
@@ -179,7 +184,7 @@ class ControllerBank:
             self._full = {B: self._row_kernel(np.repeat(np.arange(E), B))}
         return self._full[B](blocks.reshape(E * B, n))
 
-    def select(self, rows, n_rows: int):
+    def select(self, rows: np.ndarray, n_rows: int) -> Callable[[np.ndarray], np.ndarray]:
         """The bank restricted to some rows of a batch of ``n_rows`` = E·B states: a function of the
         states of those rows (len(rows), n) → their inputs (len(rows), m). :func:`closed_loop` uses it
         to stop computing the inputs of starts that have settled. Stateless banks only."""
@@ -206,7 +211,8 @@ class ControllerBank:
 
 
 
-def bank_over_starts(system, controllers: Sequence, starts, steps: int, *, target, tolerance: float = 1e-3,
+def bank_over_starts(system: ControlledMap, controllers: Sequence, starts: ArrayLike, steps: int, *,
+                     target: ArrayLike | None, tolerance: float = 1e-3,
                      settle_window: int | None = None, settle_tol: float = 1e-7, noise_sigma: float = 0.0,
                      rng: np.random.Generator | None = None, u_max: float | None = None) -> dict:
     """Every controller of ``controllers`` from the same starts (B, n), in one batched

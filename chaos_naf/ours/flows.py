@@ -8,6 +8,8 @@ return. The learning method sees only :meth:`ControlledMap.step`, so the trainer
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
@@ -15,6 +17,9 @@ from scipy.optimize import fsolve
 from ..paper.systems import ControlledMap
 from ..paper.validation import as_batch, check_number
 from .baselines import linearize
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["RosslerReturnMap"]
 
@@ -91,7 +96,7 @@ class RosslerReturnMap(ControlledMap):
         self._fixed_point = None
 
     # ------------------------------------------------------------------------------- the flow
-    def vector_field(self, t, xyz, c=None) -> np.ndarray:
+    def vector_field(self, t: float, xyz: ArrayLike, c: ArrayLike | None = None) -> np.ndarray:
         """The Rössler equations at the points ``xyz`` of shape (3,) or (3, P), with the parameter
         ``c`` (a number, or one per point; default: the uncontrolled ``c``)."""
         points = np.asarray(xyz, dtype=float)
@@ -154,13 +159,13 @@ class RosslerReturnMap(ControlledMap):
     def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self._returns(x, u)[0]
 
-    def return_times(self, x, u=None) -> np.ndarray:
+    def return_times(self, x: ArrayLike, u: ArrayLike | None = None) -> np.ndarray:
         """Time of flight from each state of ``x`` (N, 2) to its next crossing of the section."""
         states = as_batch("x", x, self.state_dim)
         inputs = np.zeros((len(states), 1)) if u is None else np.asarray(u, dtype=float).reshape(len(states), 1)
         return self._returns(states, inputs)[1]
 
-    def return_trajectory(self, x, u: float = 0.0, points: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    def return_trajectory(self, x: ArrayLike, u: float = 0.0, points: int = 400) -> tuple[np.ndarray, np.ndarray]:
         """The continuous orbit of one return from the section state ``x = (x, z)`` under the
         input ``u``, for plots: times (points,) from 0 to the return time, and the states (points, 3)."""
         state = np.asarray(x, dtype=float)
@@ -195,7 +200,7 @@ class RosslerReturnMap(ControlledMap):
             self._fixed_point = point[None, :]
         return self._fixed_point.copy()
 
-    def jacobian(self, x, h: float = 1e-6) -> np.ndarray:
+    def jacobian(self, x: ArrayLike, h: float = 1e-6) -> np.ndarray:
         """Ground truth for checking: ``dP/dx`` at the section state ``x`` (2,), u = 0, by the central
         differences of :func:`~chaos_naf.baselines.linearize`. Its perturbed states go through one
         ``step``, hence one stacked integration: they share its step sizes, so the difference does

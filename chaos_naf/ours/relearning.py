@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from typing import NamedTuple, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -163,7 +163,7 @@ def _store(arrays: dict, m: int, stage: TrainingResult, seconds: float, region: 
                                                "precision": stage.controller_precision}))
 
 
-def stages_from_arrays(arrays, mu_scale: float) -> list[RelearningStage]:
+def stages_from_arrays(arrays: Mapping[str, np.ndarray], mu_scale: float) -> list[RelearningStage]:
     """The stages that :func:`relearn_arrays` stored in ``arrays``, each with its controllers (in
     the precision recorded with the stage), region and the bias removal's records."""
     stages, m = [], 0

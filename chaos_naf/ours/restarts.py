@@ -9,6 +9,8 @@ the paper's.
 """
 from __future__ import annotations
 
+from typing import Iterable
+
 import numpy as np
 
 from ..paper.algorithm import BehaviourEnd, BehaviourHook
@@ -29,7 +31,7 @@ class CaptureCheckRestarts(BehaviourHook):
     """The hook: after each behaviour in ``checks`` (1-based, before the last of ``behaviours``),
     restart the learners that fail the check. ``counts`` (E,) says how often each was restarted."""
 
-    def __init__(self, checks, behaviours: int):
+    def __init__(self, checks: Iterable[int], behaviours: int):
         self.checks, self.behaviours = tuple(checks), int(behaviours)
         self.counts: np.ndarray | None = None
 

@@ -15,11 +15,19 @@ The wrappers are controllers themselves (states (N, n) → inputs (N, m)), so th
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any, Callable
+
 import numpy as np
 
 from ..paper.evaluation import SelectableControlLaw, as_input_columns, closed_loop, inputs_of
 from ..paper.systems import GumowskiMira
 from ..paper.validation import check_number, check_positive
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from ..paper.evaluation import ControlLaw
+    from ..paper.systems import ControlledMap
 
 __all__ = ["drifted_map", "NoisyObservation", "SaturatedInput", "perturbed_closed_loop"]
 
@@ -54,18 +62,18 @@ class NoisyObservation:
 
     stateful = True
 
-    def __init__(self, controller, sigma: float, rng: np.random.Generator):
+    def __init__(self, controller: ControlLaw, sigma: float, rng: np.random.Generator):
         sigma = _noise_level("sigma", sigma)
         if not isinstance(rng, np.random.Generator):
             raise ValueError(f"rng must be a numpy Generator; got {type(rng).__name__}")
         self.controller, self.sigma, self.rng = controller, sigma, rng
         self.state_dim, self.input_dim = int(controller.state_dim), int(controller.input_dim)
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: np.ndarray) -> None:
         if self.controller.stateful:
             self.controller.reset(np.asarray(x0, dtype=float))
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         observed = x + self.sigma * self.rng.standard_normal(x.shape)
         return inputs_of(self.controller, observed)
@@ -77,20 +85,20 @@ class SaturatedInput:
     Stateless when ``controller`` is (then :meth:`select` passes through, so ``closed_loop`` may
     hold settled starts); stateful controllers are reset through :meth:`reset`."""
 
-    def __init__(self, controller, u_max: float):
+    def __init__(self, controller: ControlLaw, u_max: float):
         self.controller, self.u_max = controller, check_positive("u_max", u_max)
         self.state_dim, self.input_dim = int(controller.state_dim), int(controller.input_dim)
         self.stateful = controller.stateful
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: np.ndarray) -> None:
         if self.stateful:
             self.controller.reset(x0)
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: np.ndarray) -> np.ndarray:
         return np.clip(inputs_of(self.controller, np.asarray(x, dtype=float)),
                        -self.u_max, self.u_max)
 
-    def select(self, rows, n_rows: int):
+    def select(self, rows: np.ndarray, n_rows: int) -> Callable[[np.ndarray], np.ndarray]:
         """The saturated inputs of a subset of the rows (see :meth:`ControllerBank.select`)."""
         if not isinstance(self.controller, SelectableControlLaw):
             return self
@@ -98,9 +106,10 @@ class SaturatedInput:
         return lambda x: np.clip(as_input_columns(inner(x), len(x), self.input_dim), -self.u_max, self.u_max)
 
 
-def perturbed_closed_loop(system, controller, starts, steps: int, *, target, noise_sigma: float = 0.0,
+def perturbed_closed_loop(system: ControlledMap, controller: ControlLaw, starts: ArrayLike, steps: int, *,
+                          target: ArrayLike | None, noise_sigma: float = 0.0,
                           rng: np.random.Generator | None = None, u_max: float | None = None,
-                          **closed_loop_options) -> dict:
+                          **closed_loop_options: Any) -> dict:
     """:func:`~chaos_naf.paper.evaluation.closed_loop` of ``controller`` on ``system`` (pass a
     :func:`drifted_map` for drift) with observation noise of standard deviation ``noise_sigma``
     (drawn from ``rng``, required when ``noise_sigma > 0``) and inputs saturated at ``u_max``

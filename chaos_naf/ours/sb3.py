@@ -22,7 +22,7 @@ Caching and evaluation are infrastructure: :mod:`chaos_naf.runs.sb3_runs`.
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import gymnasium
 import numpy as np
@@ -31,6 +31,14 @@ from ..paper.controller import Controller
 from ..paper.env import ENV_ID
 from ..paper.evaluation import random_starts
 from ..paper.network import numpy_policy, tril_size
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+    from stable_baselines3 import SAC, TD3
+
+    from ..paper.config import AlgorithmConfig
+    from ..paper.region import BoxRegion
+    from ..paper.task import Task
 
 __all__ = ["ALGORITHMS", "SETTINGS", "ENV_ID", "START_BATCH", "sb3_settings", "PreparedStarts", "actor_layers",
            "train_learner", "SB3Actors"]
@@ -50,7 +58,7 @@ def _algorithm_class(algorithm: str):
     return getattr(stable_baselines3, algorithm)
 
 
-def sb3_settings(algorithm: str, settings: str, config) -> dict:
+def sb3_settings(algorithm: str, settings: str, config: AlgorithmConfig) -> dict:
     """The keyword arguments (besides env, seed, verbose, device) of the SB3 agent.
 
     ``paper``: the actor's and the critics' hidden layers ``config.hidden`` (3 x 32 ReLU), Adam
@@ -103,7 +111,7 @@ class PreparedStarts(gymnasium.Wrapper):
     Starts are independent draws of the same law, from a generator seeded by ``reset(seed=...)``
     (SB3 seeds its first reset with the agent's seed)."""
 
-    def __init__(self, env, batch: int = START_BATCH, max_entry_steps: int = 1_000_000):
+    def __init__(self, env: gymnasium.Env, batch: int = START_BATCH, max_entry_steps: int = 1_000_000):
         super().__init__(env)
         self.batch, self.max_entry_steps = int(batch), int(max_entry_steps)
         self._rng = np.random.default_rng()
@@ -127,7 +135,7 @@ class PreparedStarts(gymnasium.Wrapper):
             raise RuntimeError(f"the uncontrolled map did not enter D within {self.max_entry_steps} steps")
         self._starts = list(x[::-1])
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self._rng, self._starts = np.random.default_rng(seed), []
         if options and options.get("x0") is not None:
@@ -138,7 +146,7 @@ class PreparedStarts(gymnasium.Wrapper):
 
 
 # ------------------------------------------------------------------------------------- the actor
-def actor_layers(model) -> list[np.ndarray]:
+def actor_layers(model: TD3 | SAC) -> list[np.ndarray]:
     """The deterministic actor of a trained SB3 TD3 or SAC model as float32 arrays
     ``[W_1, b_1, ..., W_L, b_L]`` (``W_l`` of shape (in, out)): ReLU between layers, then
     ``tanh``, which SB3 scales to the action box (``u = mu_scale tanh(·)``). SAC's deterministic
@@ -174,7 +182,8 @@ class SB3Actors:
       :class:`~chaos_naf.ours.bank.ControllerBank`).
     """
 
-    def __init__(self, layers, mu_scale: float, input_dim: int = 1):
+    def __init__(self, layers: Sequence[np.ndarray] | Sequence[Sequence[np.ndarray]], mu_scale: float,
+                 input_dim: int = 1):
         if len(layers) and isinstance(layers[0], np.ndarray):      # stacked
             stacked = [np.asarray(p, dtype=np.float32) for p in layers]
         else:
@@ -202,7 +211,7 @@ class SB3Actors:
     def __len__(self) -> int:
         return self.n_learners
 
-    def act(self, s, precision: str = "float32", learners=None) -> np.ndarray:
+    def act(self, s: np.ndarray, precision: str = "float32", learners: np.ndarray | None = None) -> np.ndarray:
         """``mu(s)`` of every learner: ``s`` (E, n) → (E, m) or (E, B, n) → (E, B, m); with
         ``learners`` (sorted indices), of those learners only, ``s`` holding their states (an
         :class:`~chaos_naf.paper.evaluation.EnsembleAct`)."""
@@ -218,7 +227,7 @@ class SB3Actors:
         mu = numpy_policy(layers, h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
         return mu[:, 0] if single else mu
 
-    def of_learners(self, rows) -> "SB3Actors":
+    def of_learners(self, rows: Sequence[int]) -> "SB3Actors":
         """The actors ``rows`` alone (actor ``rows[j]`` in row j), with the same numbers for each."""
         rows = np.asarray(list(rows), dtype=np.int64)
         return SB3Actors([p[rows] for p in self.params], self.mu_scale, self.input_dim)
@@ -227,7 +236,8 @@ class SB3Actors:
         """Learner ``i``'s weights in NAF's layout, ``[W0 (in, out), b0 (out,), ...]``."""
         return [p[i] for p in self.params]
 
-    def controllers(self, region, bias=None, precision: str = "float32") -> list[Controller]:
+    def controllers(self, region: BoxRegion, bias: ArrayLike | None = None,
+                    precision: str = "float32") -> list[Controller]:
         """One :class:`~chaos_naf.paper.controller.Controller` per learner on ``region``, with
         ``bias`` (E, m) subtracted (e.g. a :class:`~chaos_naf.ours.bias_removal.FixedPointProbe`'s)."""
         bias = np.zeros((self.n_learners, self.input_dim)) if bias is None else np.asarray(bias, dtype=float)
@@ -254,7 +264,7 @@ def _checkpoint_callback(at: Sequence[int]):
     return Checkpoints()
 
 
-def train_learner(algorithm: str, settings: str, config, task, seed: int, transitions: int,
+def train_learner(algorithm: str, settings: str, config: AlgorithmConfig, task: Task, seed: int, transitions: int,
                   checkpoints: int = 8) -> dict:
     """One SB3 learner of ``seed`` for ``transitions`` environment steps (stored transitions, all
     inside D: the environment ends an episode when the state leaves D; the next one starts from a

@@ -1,7 +1,7 @@
 """Experience replay (Algorithm 1, lines 1, 11 and 26), one buffer per learner."""
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -74,7 +74,8 @@ class ReplayBuffers:
         data[:, :old.shape[1]] = old
         self._data = data
 
-    def add(self, mask: np.ndarray, s, u, r, s_next, terminal) -> None:
+    def add(self, mask: np.ndarray, s: np.ndarray, u: np.ndarray, r: np.ndarray, s_next: np.ndarray,
+            terminal: np.ndarray) -> None:
         """Store one transition for each learner where ``mask`` is True (arrays indexed by learner)."""
         mask = np.asarray(mask, dtype=bool)
         if not mask.any():
@@ -115,7 +116,7 @@ class ReplayBuffers:
         self._size[learners] = 0
         self._position[learners] = 0
 
-    def sample(self, generators, batch_size: int) -> Batch:
+    def sample(self, generators: Sequence[np.random.Generator], batch_size: int) -> Batch:
         """``batch_size`` transitions per learner, uniformly with replacement from its own buffer.
 
         Learners with an empty buffer get index 0 (zeros); the trainer masks them out.

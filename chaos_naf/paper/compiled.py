@@ -19,7 +19,7 @@ import logging
 import math
 import os
 from contextlib import contextmanager
-from typing import Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
@@ -29,6 +29,10 @@ from .network import NAFEnsemble
 from .noise import ou_paths
 from .systems import CompiledForm, ControlledMap
 from .task import Task
+
+if TYPE_CHECKING:
+    import torch
+    from numpy.typing import DTypeLike
 
 __all__ = ["CompiledLearners", "CompiledEnsemble", "ensemble_for", "resolve_engine", "kernel_threads", "param_layout",
            "LOGGER"]
@@ -54,7 +58,7 @@ def resolve_engine(config: AlgorithmConfig, system: ControlledMap) -> tuple[str,
 
 
 @contextmanager
-def kernel_threads(count: int | None):
+def kernel_threads(count: int | None) -> Iterator[None]:
     """Run the kernels on ``count`` threads inside the block (None: as they are), then restore."""
     from . import kernels  # noqa: F401 - numba's threading layer is chosen there, before numba starts
 
@@ -101,7 +105,7 @@ class CompiledLearners:
     (``seeds``, changed by :meth:`restart`). ``network`` is a :class:`NAFEnsemble` copy of the
     weights (for results and controllers)."""
 
-    def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence, dtype=np.float32):
+    def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence, dtype: DTypeLike = np.float32):
         from . import kernels
 
         self._kernels = kernels
@@ -254,7 +258,8 @@ class CompiledLearners:
         return ClosedLoop(final_state, final_input, last_move, diverged, np.abs(final_input).max(axis=1),
                           reward_sum=reward_sum.reshape(-1), transitions=transitions.reshape(-1))
 
-    def greedy_metrics(self, count: int, generators, with_paper_start: bool = False) -> dict:
+    def greedy_metrics(self, count: int, generators: Sequence[np.random.Generator],
+                       with_paper_start: bool = False) -> dict:
         """Greedy behaviours from ``count`` random starts per learner, plus value-function extremes
         (what :meth:`Learners.greedy_metrics` measures)."""
         config, system, region = self.config, self.task.system, self.task.region
@@ -298,7 +303,7 @@ class CompiledEnsemble(NAFEnsemble):
     the same float32 tanh), so that a closed loop of ``GreedyPolicy(network.act, ...)`` repeats the
     engine's evaluation bit for bit. float64 and everything else are :class:`NAFEnsemble`'s."""
 
-    def act(self, s, precision: str = "float32", learners=None):
+    def act(self, s: np.ndarray, precision: str = "float32", learners: np.ndarray | None = None) -> np.ndarray:
         if precision != "float32":
             return super().act(s, precision, learners)
         from . import kernels
@@ -325,7 +330,8 @@ class CompiledEnsemble(NAFEnsemble):
         self._flat = None
 
 
-def ensemble_for(config: AlgorithmConfig, system: ControlledMap, params, device="cpu") -> NAFEnsemble:
+def ensemble_for(config: AlgorithmConfig, system: ControlledMap, params: Sequence[torch.Tensor],
+                 device: str | torch.device = "cpu") -> NAFEnsemble:
     """The networks ``params`` (in the order and shapes of :attr:`NAFEnsemble.params`) as the
     engine a training of ``config`` on ``system`` runs on has them: a :class:`CompiledEnsemble` on
     the compiled engine, a :class:`NAFEnsemble` on the reference one."""

@@ -9,6 +9,7 @@ import numbers
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -26,6 +27,9 @@ MAX_WORK = 10 ** 13
 #: The largest half-width of D: its corners reach the learner's float32 network.
 MAX_HALF_WIDTH = 1e30
 
+_T = TypeVar("_T")
+_ConfigT = TypeVar("_ConfigT", bound="AlgorithmConfig")
+
 
 class ConfigError(ValueError, TypeError):
     """A configuration that cannot be built: one line naming each bad field and what is allowed.
@@ -34,7 +38,7 @@ class ConfigError(ValueError, TypeError):
     keyword argument, so either ``except`` catches it."""
 
 
-def checked_init(cls):
+def checked_init(cls: type[_T]) -> type[_T]:
     """Wrap the ``__init__`` a dataclass generated so that unknown or surplus arguments raise a
     :class:`ConfigError` of one line instead of Python's ``TypeError`` (apply above ``@dataclass``)."""
     generated = cls.__init__
@@ -333,7 +337,7 @@ class AlgorithmConfig:
                           f"({largest} {parts[largest] / 2 ** 30:.3g} GiB), more than the {available / 2 ** 30:.3g} "
                           f"GiB this machine has; {advice}")
 
-    def replace(self, **changes):
+    def replace(self: _ConfigT, **changes: Any) -> _ConfigT:
         """A copy with some fields changed (and checked again)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
@@ -349,7 +353,7 @@ class AlgorithmConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping):
+    def from_dict(cls: type[_ConfigT], data: Mapping) -> _ConfigT:
         """The configuration :meth:`to_dict` wrote (also after a JSON round trip). A key that is no
         field raises a :class:`ConfigError` naming it, as :meth:`replace` does; the fields of a
         subclass (``Config``'s method settings, read into an ``AlgorithmConfig``) are skipped."""

@@ -26,7 +26,7 @@ given:
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 import numpy as np
@@ -36,6 +36,9 @@ from .config import AlgorithmConfig as Config
 from .evaluation import random_starts
 from .task import Task, make_task
 from .validation import check_integer, check_real_vector
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["ControlledMapEnv", "GumowskiMiraEnv", "ENV_ID", "register"]
 
@@ -108,7 +111,7 @@ class ControlledMapEnv(gymnasium.Env):
         return {"x": self._x.copy(), "inside": inside, "step": self._steps, **extra}
 
     # ------------------------------------------------------------------------------------------ API
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             seed = check_integer("seed", seed, 0)
         super().reset(seed=seed)
@@ -134,7 +137,7 @@ class ControlledMapEnv(gymnasium.Env):
         obs, self._s, _ = self._observe(x)
         return obs, self._info(True, uncontrolled_steps=entry)
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._x is None:
             raise RuntimeError("call reset() before step()")
         if self._done:

@@ -19,7 +19,7 @@ import secrets
 import socket
 import stat
 from pathlib import Path
-from typing import Callable
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
@@ -55,7 +55,7 @@ def owner_is_gone(host: str, pid: int) -> bool:
     return False
 
 
-def remove_stale_temporaries_of(path) -> list[Path]:
+def remove_stale_temporaries_of(path: str | os.PathLike) -> list[Path]:
     """Remove the temporary files of :func:`write_atomically` for ``path`` that a killed process
     left (its owner on this host is gone). Returns what was removed."""
     path = Path(path)
@@ -84,7 +84,7 @@ def usual_mode(base: int = 0o666) -> int:
     return base & ~mask
 
 
-def write_atomically(path, write: Callable, *, suffix: str = ".tmp") -> Path:
+def write_atomically(path: str | os.PathLike, write: Callable[[BinaryIO], Any], *, suffix: str = ".tmp") -> Path:
     """Call ``write(binary_stream)`` on a temporary file beside ``path``, then rename it to ``path``."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
@@ -107,17 +107,17 @@ def write_atomically(path, write: Callable, *, suffix: str = ".tmp") -> Path:
     return path
 
 
-def write_text_atomically(path, text: str) -> Path:
+def write_text_atomically(path: str | os.PathLike, text: str) -> Path:
     """``text`` (UTF-8) to ``path`` through :func:`write_atomically`."""
     return write_atomically(path, lambda stream: stream.write(text.encode("utf-8")))
 
 
-def write_npz_atomically(arrays: dict, path) -> Path:
+def write_npz_atomically(arrays: dict, path: str | os.PathLike) -> Path:
     """``np.savez(path, **arrays)`` through :func:`write_atomically`."""
     return write_atomically(path, lambda stream: np.savez(stream, **arrays), suffix=".npz.tmp")
 
 
-def to_jsonable(value):
+def to_jsonable(value: Any) -> Any:
     """``value`` with numpy arrays and scalars turned into lists and numbers, and NaN/inf into None
     (so that ``json.dumps(..., allow_nan=False)`` writes valid JSON)."""
     if isinstance(value, dict):
@@ -136,12 +136,12 @@ def to_jsonable(value):
     return value
 
 
-def dumps_json(data, **kwargs) -> str:
+def dumps_json(data: Any, **kwargs: Any) -> str:
     """Strict JSON text of ``data`` (see :func:`to_jsonable`)."""
     return json.dumps(to_jsonable(data), allow_nan=False, **kwargs)
 
 
-def read_regular_file(path, limit: int) -> bytes | None:
+def read_regular_file(path: str | os.PathLike, limit: int) -> bytes | None:
     """The bytes of ``path`` when it is a regular file (not a link, a folder, a pipe or a device)
     of at most ``limit`` bytes; None otherwise (a device is never opened, a pipe never waited on).
     Every reader of a file the program expects to be its own goes through this."""
@@ -163,7 +163,7 @@ def read_regular_file(path, limit: int) -> bytes | None:
         os.close(handle)
 
 
-def read_npz_entry(path, limit: int = 2 ** 33):
+def read_npz_entry(path: str | os.PathLike, limit: int = 2 ** 33) -> dict[str, np.ndarray] | None:
     """The arrays of the ``.npz`` archive ``path`` as a dict, read through
     :func:`read_regular_file`; None when it is not a regular file of at most ``limit`` bytes.
     A damaged archive raises what numpy raises."""

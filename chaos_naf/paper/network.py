@@ -7,12 +7,15 @@ outputs and gradients depend only on learner i's weights and data: E = 1 is the 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 import torch
 
 from .validation import resolve_device
+
+if TYPE_CHECKING:
+    from numpy.typing import DTypeLike
 
 __all__ = ["NAFOutput", "NAFEnsemble", "tril_size", "numpy_policy"]
 
@@ -23,7 +26,7 @@ def tril_size(m: int) -> int:
 
 
 def numpy_policy(layers: Sequence[tuple[np.ndarray, np.ndarray]], s: np.ndarray, mu_scale: float, input_dim: int,
-                 tanh_dtype=np.float32) -> np.ndarray:
+                 tanh_dtype: DTypeLike = np.float32) -> np.ndarray:
     """The policy head ``mu(s) = mu_scale · tanh(·)`` of Fig. 3 in numpy: the one numpy forward pass
     of the package (the learners' :meth:`NAFEnsemble.act`, a trained controller and a bank of them).
 

@@ -1,12 +1,14 @@
 """Exploration noise: the Ornstein–Uhlenbeck process of Eq. (14) and Sec. IV."""
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 __all__ = ["ou_paths"]
 
 
-def ou_paths(generators, steps: int, dim: int, theta: float, sigma: float) -> np.ndarray:
+def ou_paths(generators: Sequence[np.random.Generator], steps: int, dim: int, theta: float, sigma: float) -> np.ndarray:
     """One OU path per learner, shape (steps, E, dim), started at 0 (Algorithm 1, line 7).
 
     Discrete form ``delta_{k+1} = delta_k + theta (0 - delta_k) + sigma xi_k``, ``xi_k ~ N(0, 1)``.

@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["QuadraticReward"]
 
@@ -31,7 +35,7 @@ class QuadraticReward:
         object.__setattr__(self, "M1", M1)
         object.__setattr__(self, "M2", M2)
 
-    def __call__(self, s, u, s_next, next_inside) -> np.ndarray:
+    def __call__(self, s: ArrayLike, u: ArrayLike, s_next: ArrayLike, next_inside: ArrayLike) -> np.ndarray:
         """Rewards for batches: ``s``, ``s_next`` (N, n), ``u`` (N, m), ``next_inside`` (N,) bool."""
         ds = np.asarray(s_next, dtype=float) - np.asarray(s, dtype=float)
         u = np.asarray(u, dtype=float)

@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
 if TYPE_CHECKING:
     import torch
+    from numpy.typing import ArrayLike
 
 __all__ = ["check_integer", "check_number", "check_positive", "check_vector", "check_states", "as_batch",
            "check_finite", "check_real_vector", "check_seeds", "resolve_device"]
 
 
-def check_integer(name: str, value, minimum: int | None = 1) -> int:
+def check_integer(name: str, value: Any, minimum: int | None = 1) -> int:
     """``value`` as an ``int`` >= ``minimum`` (None: any integer); booleans and floats are refused."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
         raise ValueError(f"{name} must be an integer{_at_least(minimum)}; got {value!r}")
@@ -33,7 +34,7 @@ def _at_least(minimum) -> str:
     return "" if minimum is None else f" >= {minimum}"
 
 
-def check_number(name: str, value, *, low: float | None = None, high: float | None = None,
+def check_number(name: str, value: Any, *, low: float | None = None, high: float | None = None,
                  low_open: bool = False, high_open: bool = False, allow_inf: bool = False) -> float:
     """``value`` as a finite ``float`` (``allow_inf``: +-inf too) in the interval given by ``low``,
     ``high`` (closed unless ``low_open``/``high_open``); booleans and strings are refused."""
@@ -95,7 +96,7 @@ def resolve_device(device: "str | torch.device", name: str = "device") -> "torch
     return parsed
 
 
-def check_positive(name: str, value, allow_inf: bool = False) -> float:
+def check_positive(name: str, value: Any, allow_inf: bool = False) -> float:
     """``value`` as a float > 0 (finite unless ``allow_inf``)."""
     try:
         number = float(value)
@@ -106,7 +107,7 @@ def check_positive(name: str, value, allow_inf: bool = False) -> float:
     return number
 
 
-def check_vector(name: str, value, size: int) -> np.ndarray:
+def check_vector(name: str, value: ArrayLike, size: int) -> np.ndarray:
     """``value`` as a finite float vector of ``size`` entries (a scalar is a vector of one)."""
     try:
         array = np.asarray(value, dtype=float).reshape(-1) if np.ndim(value) else np.full(1, float(value))
@@ -119,7 +120,7 @@ def check_vector(name: str, value, size: int) -> np.ndarray:
     return array
 
 
-def check_states(x, n: int) -> np.ndarray:
+def check_states(x: ArrayLike, n: int) -> np.ndarray:
     """States as a float array of shape (N, n)."""
     x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[1] != n:
@@ -127,7 +128,7 @@ def check_states(x, n: int) -> np.ndarray:
     return x
 
 
-def as_batch(name: str, value, width: int) -> np.ndarray:
+def as_batch(name: str, value: ArrayLike, width: int) -> np.ndarray:
     """``value`` as a float array of shape (N, width); a single row (width,) is N = 1."""
     array = np.asarray(value, dtype=float)
     if array.ndim == 1 and array.shape[0] == width:
@@ -137,7 +138,7 @@ def as_batch(name: str, value, width: int) -> np.ndarray:
     return array
 
 
-def check_finite(**values) -> None:
+def check_finite(**values: Any) -> None:
     """A ValueError naming the first parameter that is not a finite number."""
     for label, value in values.items():
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Real, np.floating, np.integer)) \
@@ -153,7 +154,7 @@ def _holds_boolean_or_text(value) -> bool:
     return False
 
 
-def check_real_vector(name: str, value, size: int) -> np.ndarray:
+def check_real_vector(name: str, value: Any, size: int) -> np.ndarray:
     """``value`` as a finite float vector of ``size`` entries (any shape holding ``size`` numbers);
     booleans, text and other objects are refused, not read as numbers."""
     problem = f"{name} must be {size} finite number(s); got {value!r}"
@@ -171,7 +172,7 @@ def check_real_vector(name: str, value, size: int) -> np.ndarray:
     return array
 
 
-def check_seeds(seeds) -> list[int]:
+def check_seeds(seeds: Iterable[int]) -> list[int]:
     """``seeds`` as a non-empty list of distinct integers >= 0 (one per learner); a bare number,
     text, booleans and floats are refused."""
     if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
