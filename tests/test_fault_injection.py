@@ -172,7 +172,8 @@ class Reader(ControlledMap):
 
 
 def test_a_changed_gain_is_never_served_from_the_cache(tiny_config, tmp_path):
-    """The issue's case end to end: gain 1, then gain 0, same class, same parameters()."""
+    """A plant whose gain changes (gain 1, then gain 0, same class, same parameters()) is never served
+    the other gain's entry."""
     first = cached_train(tiny_config, [0], tmp_path, progress=False, system=_Plant(1.0))
     second = cached_train(tiny_config, [0], tmp_path, progress=False, system=_Plant(0.0))
     assert len(list(tmp_path.glob("train-*.npz"))) == 2

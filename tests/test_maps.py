@@ -1,4 +1,4 @@
-"""The Hénon and logistic maps and the rescaled plant (chaos_naf.ours.maps; issue 5): ground truth,
+"""The Hénon and logistic maps and the rescaled plant (chaos_naf.ours.maps): ground truth,
 region estimation and the unchanged pipeline."""
 from __future__ import annotations
 

@@ -33,7 +33,7 @@ class ControllerBank:
 
     Members of one kind are evaluated together: :class:`OGYController` and
     :class:`DelayedFeedbackController` with stacked gains, and trained
-    :class:`~chaos_naf.controller.Controller` objects of one architecture and region with stacked
+    :class:`~chaos_naf.paper.controller.Controller` objects of one architecture and region with stacked
     weights (batched matrix products over the states inside D only; the arithmetic of
     ``Controller.inputs``, equal to it up to float32 rounding). Any other mix is called block by
     block. :meth:`select` gives the inputs of a subset of the rows, for :func:`closed_loop`.

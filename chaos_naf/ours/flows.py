@@ -202,7 +202,7 @@ class RosslerReturnMap(ControlledMap):
 
     def jacobian(self, x: ArrayLike, h: float = 1e-6) -> np.ndarray:
         """Ground truth for checking: ``dP/dx`` at the section state ``x`` (2,), u = 0, by the central
-        differences of :func:`~chaos_naf.baselines.linearize`. Its perturbed states go through one
+        differences of :func:`~chaos_naf.ours.baselines.linearize`. Its perturbed states go through one
         ``step``, hence one stacked integration: they share its step sizes, so the difference does
         not see the step control."""
         state = np.asarray(x, dtype=float)

@@ -41,7 +41,7 @@ class RelearningStage(NamedTuple):
     """The selected learners after ``behaviours`` behaviours of fine-tuning on the new plant."""
 
     behaviours: int
-    controllers: list          #: one :class:`~chaos_naf.controller.Controller` per selected learner,
+    controllers: list          #: one :class:`~chaos_naf.paper.controller.Controller` per selected learner,
     #: in the precision of the method's trained controllers (``TrainingResult.controller_precision``:
     #: the paper's float32, the bias removal's ``probe_precision``)
     region: BoxRegion          #: D re-estimated from the new plant's uncontrolled data

@@ -1,4 +1,4 @@
-"""The paper's task assembled from a :class:`~chaos_naf.config.Config`: system, region D, reward."""
+"""The paper's task assembled from a :class:`~chaos_naf.paper.config.AlgorithmConfig`: system, region D, reward."""
 from __future__ import annotations
 
 from typing import NamedTuple
