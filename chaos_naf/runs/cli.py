@@ -126,6 +126,16 @@ def _formats(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+def _system_name(text: str) -> str:
+    """A system's command-line name: one of the package's maps, or ``dysts:NAME``."""
+    from ..ours.systems_registry import resolve
+
+    try:
+        return resolve(text).name
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def _grid(text: str) -> int:
     value = _integer(text, 2)
     if value > 1000:
@@ -263,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     estimate.add_argument("--json", action="store_true", help="print one JSON object")
     from ..ours.systems_registry import SYSTEMS, UNITS
 
-    estimate.add_argument("--system", choices=list(SYSTEMS),
+    system_metavar = "{" + ",".join([*SYSTEMS, "dysts:NAME"]) + "}"
+    estimate.add_argument("--system", type=_system_name, metavar=system_metavar,
                           help="the map observed, with the book's settings for it, in its own units (default "
                                "gumowski-mira, the paper's)")
 
@@ -302,8 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--overwrite", action="store_true",
                        help="replace an existing DIR that is a run folder holding only the run's files")
     train.add_argument("--method", choices=list(METHODS), help="training method (default paper)")
-    train.add_argument("--system", choices=list(SYSTEMS),
-                       help="the plant (default gumowski-mira, the paper's; see below)")
+    train.add_argument("--system", type=_system_name, metavar=system_metavar,
+                       help="the plant (default gumowski-mira, the paper's; dysts:NAME: a map of the dysts "
+                            "catalogue, chapter 13; see below)")
     train.add_argument("--units", choices=list(UNITS),
                        help="the units the learner sees the plant in (default: the system's, see below)")
     train.add_argument("--config", type=Path, metavar="SUMMARY",
@@ -441,7 +453,7 @@ def _train_setup(args):
 
         return config, build, spec.name, summary["seeds"]
     name = args.system or "gumowski-mira"
-    spec = registry.SYSTEMS[name]
+    spec = registry.resolve(name)
     method = args.method or "paper"
     plant_config = _config_from(args, base={**spec.settings, **spec.method_settings.get(method, {})},
                                 behaviours=args.episodes, method=method)
@@ -461,8 +473,8 @@ def _cmd_estimate(args) -> int:
     from ..paper.region import BoxRegion, estimate_fixed_points
 
     name = args.system or "gumowski-mira"
-    spec = registry.SYSTEMS[name]
-    config = _config_from(args, base=spec.settings)
+    spec = registry.resolve(name)
+    config = _config_from(args, base=dict(spec.settings))
     started = time.perf_counter()
     system = spec.build(config)
     try:
