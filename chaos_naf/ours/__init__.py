@@ -14,6 +14,7 @@ module                 what
 ``relearning``         learners that keep learning on a changed plant
 ``systems_registry``   every map by name, with the settings the book trains it with
 ``sb3``                Stable-Baselines3's TD3 and SAC on the same task, for comparison
+``periodic``           period-p orbits: Sec. II for F^p, Algorithm 1 and bias removal on the cycle, baselines
 =====================  ================================================================
 
 Modules here import :mod:`chaos_naf.paper`, never :mod:`chaos_naf.runs`.

@@ -24,6 +24,7 @@ from .evaluation import (GreedyPolicy, closed_loop, greedy_inputs, closed_loop_m
                          true_fixed_points_or_none)
 from .network import NAFEnsemble
 from .noise import ou_paths
+from .region import BoxRegion
 from .task import Task, make_task
 from .validation import check_integer, resolve_device
 
@@ -168,7 +169,7 @@ class Learners:
     def __init__(self, config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
         self.config, self.task, self.streams = config, task, list(streams)
         self.seeds = [s.seed for s in self.streams]
-        n, m = task.system.state_dim, task.system.input_dim
+        n, m = task.region.obs_dim, task.system.input_dim   # what phi gives: the state, in D's box
         self.network = NAFEnsemble([s.init for s in streams], n, m, config.hidden, config.mu_scale, config.device)
         self._flat_target = flatten(self.network.clone_params())          # line 3, as one (E, P) array
         self.target = flat_views(self._flat_target, self.network.params)   # ... seen in the weights' shapes
@@ -283,6 +284,9 @@ def make_learners(config: AlgorithmConfig, task: Task, streams: Sequence[Learner
     from .compiled import LOGGER, CompiledLearners, resolve_engine
 
     engine, why = resolve_engine(config, task.system)
+    if engine == "compiled" and not isinstance(task.region, BoxRegion):
+        engine, why = "reference", (f"the compiled engine knows the box D of a fixed point only; a region of "
+                                    f"kind {type(task.region).__name__} trains on the reference engine")
     if why is not None:
         LOGGER.info(why)
     return CompiledLearners(config, task, streams) if engine == "compiled" else Learners(config, task, streams)
@@ -303,7 +307,7 @@ def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: 
                        region=region, reward=reward)
     if loop.diverged.any():
         raise FloatingPointError("the closed loop produced a non-finite state")
-    metrics = closed_loop_metrics(loop, region, true_fixed_points_or_none(system), E)
+    metrics = closed_loop_metrics(loop, region, true_points_or_none(system, region), E)
     if with_reference_start and system.reference_start is not None:
         start = np.broadcast_to(system.reference_start, (E, system.state_dim))
         paper = closed_loop(system, policy, start, config.steps_per_behaviour, region=region, reward=reward)
@@ -314,9 +318,18 @@ def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: 
     return metrics
 
 
+def true_points_or_none(system, region):
+    """Ground truth for the metrics only: the points the loop should hold, the system's true fixed
+    points, or a region's own (a periodic orbit's true points, ``region.true_points(system)``)."""
+    if hasattr(region, "true_points"):
+        return region.true_points(system)
+    return true_fixed_points_or_none(system)
+
+
 def value_extremes(network: NAFEnsemble, region, points: int) -> dict:
-    """The largest V and the largest eigenvalue of P over a ``points`` × ``points`` grid of D', per learner."""
-    grid = grid_over_region(region, points)
+    """The largest V and the largest eigenvalue of P over a ``points`` × ``points`` grid of D', per
+    learner (a region of another kind gives its own grid of observations, ``observation_grid``)."""
+    grid = region.observation_grid(points) if hasattr(region, "observation_grid") else grid_over_region(region, points)
     heads = network.evaluate(np.broadcast_to(grid, (network.n_learners, *grid.shape)))
     return {"max_value": heads["value"].max(axis=1), "max_P": np.linalg.eigvalsh(heads["P"]).max(axis=(1, 2))}
 

@@ -6,8 +6,11 @@ and the region D it was trained on. Applied to a state ``x`` of the map it retur
 ``u = mu(phi(x)) - bias``  if ``x`` is in D,      ``u = 0``  otherwise,
 
 where ``phi(x) = x - x_hat_f`` (Eq. 5), ``mu = mu_scale · tanh(·)`` is the policy head of Fig. 3 and
-``bias`` is an input offset removed from the policy (zero for the paper's method). The forward
-pass is plain numpy; torch is used only to read and write the file.
+``bias`` is an input offset removed from the policy (zero for the paper's method). A controller of
+a period-p orbit (ours, :mod:`chaos_naf.ours.periodic`) has the orbit's region instead of the box
+D (:class:`~chaos_naf.paper.region.CycleRegion`): its ``phi`` is the observation of that module, ``bias`` holds one offset per orbit point (p, m),
+and the metadata record the period and the estimated orbit. The forward pass is plain numpy; torch
+is used only to read and write the file.
 
 The file is one ``torch.save`` archive of plain data (read back with ``weights_only=True``, so
 loading never unpickles arbitrary objects)::
@@ -29,7 +32,7 @@ import numpy as np
 
 from .files import to_jsonable, write_atomically
 from .network import numpy_policy
-from .region import BoxRegion
+from .region import BoxRegion, CycleRegion
 from .validation import check_number
 
 __all__ = ["Controller", "ControllerFileError", "FORMAT", "FORMAT_VERSION"]
@@ -72,15 +75,16 @@ class Controller:
                  bias: np.ndarray | None = None, metadata: dict | None = None, precision: str = "float32"):
         if precision not in self.PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(self.PRECISIONS)}; got {precision!r}")
-        if not isinstance(region, BoxRegion):
-            raise TypeError(f"region must be a BoxRegion; got {type(region).__name__}")
+        if not isinstance(region, BoxRegion) and not _is_cycle_region(region):
+            raise TypeError(f"region must be a BoxRegion or a periodic orbit's CycleRegion; "
+                            f"got {type(region).__name__}")
         if not (isinstance(mu_scale, (int, float, np.floating)) and math.isfinite(mu_scale) and mu_scale > 0):
             raise ValueError(f"mu_scale must be a positive finite number; got {mu_scale!r}")
         params = [np.asarray(p) for p in params]
         if len(params) < 2 or len(params) % 2:
             raise ValueError(f"params must be pairs (W, b) of at least one layer; got {len(params)} arrays")
         weights, biases = [], []
-        width = region.dim
+        width = region.obs_dim
         for layer in range(len(params) // 2):
             W, b = params[2 * layer], params[2 * layer + 1]
             if W.ndim != 2 or W.shape[0] != width:
@@ -96,9 +100,13 @@ class Controller:
         self.input_dim = _output_input_dim(width)
         self.state_dim = region.dim
         m = self.input_dim
-        bias = np.zeros(m) if bias is None else np.asarray(bias, dtype=float).reshape(-1)
-        if bias.shape != (m,) or not np.all(np.isfinite(bias)):
-            raise ValueError(f"bias must hold {m} finite number(s); got {np.asarray(bias).tolist()}")
+        #: one offset (m,), or one per point of a periodic orbit (p, m)
+        shape = (region.period, m) if _is_cycle_region(region) else (m,)
+        bias = np.zeros(shape) if bias is None else np.asarray(bias, dtype=float)
+        if bias.size == int(np.prod(shape)):
+            bias = bias.reshape(shape)
+        if bias.shape != shape or not np.all(np.isfinite(bias)):
+            raise ValueError(f"bias must hold {shape} finite number(s); got {np.asarray(bias).tolist()}")
         self._weights, self._biases = weights, biases
         #: "float32": the network's own precision (products in float32, tanh in float64);
         #: "float64": the same weights evaluated in double precision (the bias-removal method's)
@@ -118,15 +126,30 @@ class Controller:
 
     @property
     def fixed_point(self) -> np.ndarray:
-        """The estimate x_hat_f: the centre of D."""
+        """The estimate x_hat_f: the centre of D (for a periodic orbit, its first estimated point)."""
+        if _is_cycle_region(self.region):
+            return self.region.points[0].copy()
         return np.asarray(self.region.center, dtype=float)
+
+    @property
+    def period(self) -> int:
+        """The period of the orbit the controller holds (1: a fixed point)."""
+        return self.region.period if _is_cycle_region(self.region) else 1
+
+    @property
+    def orbit(self) -> np.ndarray:
+        """The estimated orbit x_hat_1..x_hat_p, (p, n) (the fixed point's estimate for p = 1)."""
+        return self.region.points.copy() if _is_cycle_region(self.region) else self.fixed_point[None, :]
 
     def policy(self, s) -> np.ndarray:
         """``mu(s) - bias`` for transformed states ``s`` of shape (..., n) → (..., m); no check of D."""
         h = np.asarray(s, dtype=np.float32 if self.precision == "float32" else np.float64)
-        if h.shape[-1] != self.state_dim:
-            raise ValueError(f"states must have shape (..., {self.state_dim}); got {h.shape}")
+        width = self.region.obs_dim
+        if h.shape[-1] != width:
+            raise ValueError(f"states must have shape (..., {width}); got {h.shape}")
         mu = numpy_policy(self._layers, h, self.mu_scale, self.input_dim, tanh_dtype=np.float64)
+        if self.bias.ndim == 2:   # a periodic orbit: the offset of the point the observation refers to
+            return mu - self.bias[self.region.index_of(s)]
         return mu - self.bias
 
     def inputs(self, x) -> np.ndarray:
@@ -153,9 +176,9 @@ class Controller:
         return u[0] if single else u
 
     def __repr__(self) -> str:
-        widths = [self.state_dim] + [W.shape[1] for W in self._weights]
-        return (f"Controller(layers={widths}, mu_scale={self.mu_scale}, x_hat_f={list(self.region.center)}, "
-                f"bias={self.bias.tolist()})")
+        widths = [self.region.obs_dim] + [W.shape[1] for W in self._weights]
+        return (f"Controller(layers={widths}, mu_scale={self.mu_scale}, period={self.period}, "
+                f"orbit={self.orbit.tolist()}, bias={self.bias.tolist()})")
 
     # ---------------------------------------------------------------------------------- training
     @classmethod
@@ -174,7 +197,9 @@ class Controller:
         bias = None if result.bias is None else np.asarray(result.bias[i], dtype=float)
         system = task.system
         metadata = {
-            "fixed_point": list(task.region.center),
+            "fixed_point": _estimated_orbit(task.region)[0],
+            "period": len(_estimated_orbit(task.region)),
+            "orbit": _estimated_orbit(task.region),
             "region": task.region.to_dict(),
             "config": config.to_dict(),
             "seed": int(result.seeds[i]),
@@ -287,8 +312,20 @@ class Controller:
         return controller
 
 
-def _checked_region(data) -> BoxRegion:
-    """The region of a controller file: finite, the same dimension throughout, low <= centre <= high."""
+def _estimated_orbit(region) -> list:
+    """The estimated points the region is built around: [x_hat_f] for D, x_hat_1..x_hat_p for an orbit."""
+    return region.points.tolist() if _is_cycle_region(region) else [list(region.center)]
+
+
+def _is_cycle_region(region) -> bool:
+    return isinstance(region, CycleRegion)
+
+
+def _checked_region(data):
+    """The region of a controller file: finite, the same dimension throughout, low <= centre <= high
+    (a periodic orbit's: finite points and half-width, boxes apart)."""
+    if isinstance(data, dict) and data.get("kind") == "cycle":
+        return CycleRegion.from_dict(data)
     region = BoxRegion.from_dict(data)
     center, low, high = (np.asarray(v, dtype=float) for v in (region.center, region.low, region.high))
     if not (center.ndim == 1 and center.size >= 1 and center.shape == low.shape == high.shape):
@@ -315,9 +352,11 @@ def _plain_array(tensor) -> np.ndarray:
         raise ValueError(f"a tensor of dtype {tensor.dtype} ({' '.join(str(error).split())[:120]})") from None
 
 
-def _probe_states(region: BoxRegion) -> np.ndarray:
+def _probe_states(region) -> np.ndarray:
     """States of D' where a loaded controller must give finite inputs: the centre, corners (up to
-    1024) and 256 fixed pseudo-random points."""
+    1024) and 256 fixed pseudo-random points (a periodic orbit's: a grid over every box)."""
+    if _is_cycle_region(region):
+        return region.observation_grid(5)
     low = np.asarray(region.low, dtype=float) - np.asarray(region.center, dtype=float)
     high = np.asarray(region.high, dtype=float) - np.asarray(region.center, dtype=float)
     n = low.size

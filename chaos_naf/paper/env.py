@@ -90,9 +90,13 @@ class ControlledMapEnv(gymnasium.Env):
                              f"dimension(s) but the system {self.system.state_dim}")
         self.max_entry_steps = int(max_entry_steps)
         self.render_mode = None
-        center = np.asarray(self.region.center, dtype=float)
-        self._low = (np.asarray(self.region.low, dtype=float) - center).astype(np.float32)
-        self._high = (np.asarray(self.region.high, dtype=float) - center).astype(np.float32)
+        if hasattr(self.region, "observation_bounds"):     # a periodic orbit's region (ours)
+            low, high = self.region.observation_bounds()
+            self._low, self._high = low.astype(np.float32), high.astype(np.float32)
+        else:
+            center = np.asarray(self.region.center, dtype=float)
+            self._low = (np.asarray(self.region.low, dtype=float) - center).astype(np.float32)
+            self._high = (np.asarray(self.region.high, dtype=float) - center).astype(np.float32)
         self.observation_space = spaces.Box(self._low, self._high, dtype=np.float32)
         scale = np.float32(config.mu_scale)
         self.action_space = spaces.Box(-scale, scale, shape=(self.system.input_dim,), dtype=np.float32)

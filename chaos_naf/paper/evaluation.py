@@ -110,6 +110,7 @@ class GreedyPolicy:
         self.act, self.region = act, region
         self.n_learners = check_integer("n_learners", n_learners, 1)
         self.state_dim, self.input_dim = region.dim, int(input_dim)
+        self.obs_dim = region.obs_dim   # what phi gives the policy (the state, for the box D)
 
     def reset(self, x0) -> None:
         pass
@@ -120,7 +121,7 @@ class GreedyPolicy:
     def inputs_from(self, s: np.ndarray, inside: np.ndarray) -> np.ndarray:
         """The inputs for states already transformed by ``region.phi``: ``s`` (N, n), ``inside`` (N,)."""
         E = self.n_learners
-        u = greedy_inputs(self.act, s.reshape(E, -1, self.state_dim), inside.reshape(E, -1), self.input_dim)
+        u = greedy_inputs(self.act, s.reshape(E, -1, self.obs_dim), inside.reshape(E, -1), self.input_dim)
         return u.reshape(-1, self.input_dim)
 
 
@@ -430,8 +431,11 @@ def closed_loop_metrics(loop: ClosedLoop, region: BoxRegion, true_fixed_points: 
             total = loop.transitions.reshape(E, -1).sum(axis=1)
             metrics["mean_reward"] = np.where(total > 0, loop.reward_sum.reshape(E, -1).sum(axis=1)
                                               / np.maximum(total, 1), np.nan)
-        metrics["final_distance_to_estimate"] = over_captured(
-            np.linalg.norm(final_state - np.asarray(region.center), axis=-1))
+        if hasattr(region, "distance_to_estimate"):   # a region of several points (a periodic orbit's)
+            to_estimate = region.distance_to_estimate(final_state)
+        else:
+            to_estimate = np.linalg.norm(final_state - np.asarray(region.center), axis=-1)
+        metrics["final_distance_to_estimate"] = over_captured(to_estimate)
         metrics["steady_abs_u"] = over_captured(np.abs(final_input).max(axis=-1))
         if true_fixed_points is not None:
             d = np.linalg.norm(final_state[..., None, :] - true_fixed_points, axis=-1).min(axis=-1)

@@ -1,4 +1,5 @@
-"""Fixed-point estimation from uncontrolled data and the region D (Sec. II, Eq. 2–5)."""
+"""Fixed-point estimation from uncontrolled data and the region D (Sec. II, Eq. 2–5); the region
+of a period-p orbit (ours: :class:`CycleRegion`, estimated by :mod:`chaos_naf.ours.periodic`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,7 +9,7 @@ import numpy as np
 
 from .systems import ControlledMap, GumowskiMira
 
-__all__ = ["BoxRegion", "RegionEstimate", "collect_near_fixed_states", "estimate_fixed_points",
+__all__ = ["BoxRegion", "CycleRegion", "true_orbit", "RegionEstimate", "collect_near_fixed_states", "estimate_fixed_points",
            "cluster_states"]
 
 _NORMS = {1: 1, 2: 2, np.inf: np.inf, "inf": np.inf}
@@ -46,6 +47,12 @@ class BoxRegion:
 
     @property
     def dim(self) -> int:
+        return len(self.center)
+
+    @property
+    def obs_dim(self) -> int:
+        """The width of what :meth:`phi` gives the learner: the state's (a region of another kind,
+        such as a periodic orbit's, may add to it)."""
         return len(self.center)
 
     @property
@@ -90,6 +97,146 @@ class BoxRegion:
                        tuple(map(float, data["high"])))
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"a region needs numeric 'center', 'low' and 'high'; got {data!r}") from error
+
+
+class CycleRegion:
+    """Ours, not the paper's (:mod:`chaos_naf.ours.periodic`): D for a period-p orbit, the union of
+    the boxes ``||x - x_hat_i||_inf <= h`` (p of them, in the map's order), with the learner's
+    observation (see that module's text).
+
+    :meth:`phi` gives ``(obs, inside)``: ``obs = ((x - x_hat_i) / h, e_i)`` for the point i nearest
+    in units of D (``e_i`` the one-hot code of i, absent for p = 1), zeros outside D."""
+
+    def __init__(self, points, half_width):
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        half = np.broadcast_to(np.asarray(half_width, dtype=float), (points.shape[1],)).copy()
+        if not np.all(np.isfinite(points)) or not np.all(np.isfinite(half)) or np.any(half <= 0):
+            raise ValueError("an orbit's region needs finite points and a positive half-width")
+        self.points, self.half = points, half
+        self.period, self.dim = points.shape
+        self.obs_dim = self.dim + (self.period if self.period > 1 else 0)
+        if self.period > 1:
+            gaps = np.abs(points[:, None, :] - points[None, :, :]) / half
+            gaps = gaps.max(axis=-1)[~np.eye(self.period, dtype=bool)]
+            if gaps.min() <= 2:
+                raise ValueError("the boxes of the orbit's points overlap; choose a smaller half-width")
+        self._eye = np.eye(self.period)
+
+    def __eq__(self, other):
+        return (isinstance(other, CycleRegion) and np.array_equal(self.points, other.points)
+                and np.array_equal(self.half, other.half))
+
+    def __hash__(self):
+        return hash((self.points.tobytes(), self.half.tobytes()))
+
+    def __repr__(self) -> str:
+        return f"CycleRegion(points={self.points.tolist()}, half_width={self.half.tolist()})"
+
+    def scaled(self, x):
+        """``(index, d)``: the nearest point i of states ``x`` (..., n) in units of D and the
+        deviation ``d = (x - x_hat_i) / h`` (..., n)."""
+        x = np.asarray(x, dtype=float)
+        d = (x[..., None, :] - self.points) / self.half           # (..., p, n)
+        with np.errstate(invalid="ignore"):
+            size = np.abs(d).max(axis=-1)
+        size = np.where(np.isfinite(size), size, np.inf)
+        index = size.argmin(axis=-1)
+        return index, np.take_along_axis(d, index[..., None, None], axis=-2)[..., 0, :]
+
+    def contains(self, x) -> np.ndarray:
+        """Boolean mask (...,): the state lies in one of the boxes (non-finite states are outside)."""
+        _, d = self.scaled(x)
+        with np.errstate(invalid="ignore"):
+            return np.all(np.abs(d) <= 1.0, axis=-1)
+
+    def phi(self, x):
+        """The observation ``(obs (..., obs_dim), inside (...,))`` (zeros where outside D)."""
+        index, d = self.scaled(x)
+        with np.errstate(invalid="ignore"):
+            inside = np.all(np.abs(d) <= 1.0, axis=-1)
+        obs = np.concatenate([d, self._eye[index]], axis=-1) if self.period > 1 else d
+        obs[~inside] = 0.0
+        return obs, inside
+
+    def index_of(self, obs) -> np.ndarray:
+        """The orbit point an observation (..., obs_dim) refers to (0 for p = 1)."""
+        obs = np.asarray(obs)
+        if self.period == 1:
+            return np.zeros(obs.shape[:-1], dtype=int)
+        return obs[..., self.dim:].argmax(axis=-1)
+
+    def observation(self, index, d) -> np.ndarray:
+        """The observation of deviation ``d`` (..., n, units of D) at orbit point ``index`` (...)."""
+        d = np.asarray(d, dtype=float)
+        if self.period == 1:
+            return d.copy()
+        return np.concatenate([d, self._eye[np.asarray(index)]], axis=-1)
+
+    def distance_to_estimate(self, x) -> np.ndarray:
+        """The Euclidean distance (...,) of states (..., n) to the nearest ``x_hat_i``."""
+        return np.linalg.norm(np.asarray(x, float)[..., None, :] - self.points, axis=-1).min(axis=-1)
+
+    def true_points(self, system) -> np.ndarray | None:
+        """Ground truth for the metrics only: the true orbit near the estimate (:func:`true_orbit`)."""
+        if not hasattr(system, "jacobian"):
+            return None
+        key = ("_truth", id(system))
+        if getattr(self, "_truth_key", None) != key:
+            self._truth, self._truth_key = true_orbit(system, self.points), key
+        return self._truth
+
+    def observation_grid(self, points: int) -> np.ndarray:
+        """Observations over every box: a ``points``^n grid of ``[-1, 1]^n`` at each orbit point."""
+        axes = [np.linspace(-1.0, 1.0, points)] * self.dim
+        grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="xy")], axis=1)
+        return np.concatenate([self.observation(np.full(len(grid), i), grid) for i in range(self.period)])
+
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds (obs_dim,) of an observation: the deviation in [-1, 1]^n, the code in [0, 1]^p."""
+        low = np.concatenate([-np.ones(self.dim), np.zeros(self.obs_dim - self.dim)])
+        return low, np.ones(self.obs_dim)
+
+    def box_corners(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p, n) low and high corners of the boxes."""
+        return self.points - self.half, self.points + self.half
+
+    def to_dict(self) -> dict:
+        return {"kind": "cycle", "period": self.period, "points": self.points.tolist(),
+                "half_width": self.half.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "CycleRegion":
+        try:
+            region = cls(np.asarray(data["points"], dtype=float), np.asarray(data["half_width"], dtype=float))
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"an orbit's region needs 'points' and 'half_width'; got {data!r}") from error
+        if int(data.get("period", region.period)) != region.period:
+            raise ValueError(f"the region records period {data.get('period')!r} but {region.period} points")
+        return region
+
+
+def true_orbit(system: ControlledMap, guess, steps: int = 50) -> np.ndarray:
+    """Ground truth for checking only: Newton's method on ``F^p(x) - x = 0`` with the map's
+    Jacobian (``system.jacobian``) from ``guess`` (p, n), its first point. Returns the orbit's
+    points (p, n) in the map's order, starting from the one nearest to ``guess[0]``."""
+    guess = np.asarray(guess, dtype=float)
+    period, n = guess.shape
+    x = guess[0].copy()
+    for _ in range(steps):
+        points, J = [x], np.eye(n)
+        for _ in range(period):
+            J = system.jacobian(points[-1]) @ J
+            points.append(system.step(points[-1][None])[0])
+        residual = points[-1] - x
+        step = np.linalg.solve(J - np.eye(n), -residual)
+        x = x + step
+        if np.abs(step).max() <= 1e-15 * max(1.0, np.abs(x).max()):
+            break
+    points = [x]
+    for _ in range(period - 1):
+        points.append(system.step(points[-1][None])[0])
+    return np.array(points)
+
 
 
 class RegionEstimate(NamedTuple):

@@ -17,5 +17,6 @@ module                 what
 ``plotting``           the book's figure helpers
 ``cli``                the ``chaos-naf`` command line
 ``sb3_runs``           chapter 12's SB3 learners, cached, and its comparison table
+``periodic_study``     the periodic-orbit chapter's trainings and measurements, cached
 =====================  ================================================================
 """

@@ -271,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "of Eq. (2), cluster them and average the largest cluster (Eq. 3).")
     _add_region_options(estimate, "--seed")
     estimate.add_argument("--json", action="store_true", help="print one JSON object")
+    estimate.add_argument("--period", type=_positive_int, metavar="P",
+                          help="estimate the period-P orbit instead of the fixed point (ours, chapter 10), with the "
+                               "book's settings for that orbit (default 1)")
     from ..ours.systems_registry import SYSTEMS, UNITS
 
     system_metavar = "{" + ",".join([*SYSTEMS, "dysts:NAME"]) + "}"
@@ -316,6 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--system", type=_system_name, metavar=system_metavar,
                        help="the plant (default gumowski-mira, the paper's; dysts:NAME: a map of the dysts "
                             "catalogue, chapter 13; see below)")
+    train.add_argument("--period", type=_positive_int, metavar="P",
+                       help="stabilise the period-P orbit (ours, chapter 10) with the book's settings for that "
+                            "orbit; the learner sees each orbit point's box in units of D and which point it is "
+                            "(default 1: the fixed point, the paper's task)")
     train.add_argument("--units", choices=list(UNITS),
                        help="the units the learner sees the plant in (default: the system's, see below)")
     train.add_argument("--config", type=Path, metavar="SUMMARY",
@@ -434,8 +441,10 @@ def _train_setup(args):
             spec, units = registry.spec_for_record(summary["system"])
         except ValueError as error:
             raise CliError(f"--config: {error}") from None
+        period = int(summary.get("period") or 1)
         for flag, given, was in (("--method", args.method, recorded.get("method", "paper")),
-                                 ("--system", args.system, spec.name), ("--units", args.units, units)):
+                                 ("--system", args.system, spec.name), ("--units", args.units, units),
+                                 ("--period", args.period, period)):
             if given is not None and given != was:
                 raise CliError(f"{flag} {given} differs from the recorded run's {was}; drop --config to train "
                                "another run")
@@ -447,24 +456,51 @@ def _train_setup(args):
 
         def build():
             try:
+                if period > 1:
+                    return config, _cycle_task(system, config, period)
                 return config, make_task(config, system=system)
             except ValueError as error:  # e.g. no state satisfied Eq. (2)
                 raise CliError(f"invalid configuration: {error}") from None
 
-        return config, build, spec.name, summary["seeds"]
+        return config, build, _shown(spec.name, period), summary["seeds"]
     name = args.system or "gumowski-mira"
     spec = registry.resolve(name)
     method = args.method or "paper"
-    plant_config = _config_from(args, base={**spec.settings, **spec.method_settings.get(method, {})},
-                                behaviours=args.episodes, method=method)
+    period = args.period or 1
+    if period > 1 and args.units is not None:
+        raise CliError(f"--units {args.units} applies to a fixed point; with --period {period} the learner sees "
+                       "each orbit point's box in units of D")
+    plant_config = _config_from(args, base=_settings_of(spec, method, period), behaviours=args.episodes, method=method)
 
     def build():
         try:
+            if period > 1:
+                return plant_config, _cycle_task(spec.build(plant_config), plant_config, period)
             return registry.build_task(name, plant_config, args.units)
         except ValueError as error:  # e.g. no state satisfied Eq. (2)
             raise CliError(f"invalid configuration: {error}") from None
 
-    return plant_config, build, name, None
+    return plant_config, build, _shown(name, period), None
+
+
+def _settings_of(spec, method: str, period: int = 1) -> dict:
+    """The book's settings of a map for ``method`` (and for its period-``period`` orbit), in plant units."""
+    settings = {**spec.settings, **spec.method_settings.get(method, {})}
+    if period > 1:
+        from ..ours.periodic import ORBIT_SETTINGS
+
+        settings.update(ORBIT_SETTINGS.get((spec.name, period), {}))
+    return settings
+
+
+def _cycle_task(system, config, period: int):
+    from ..ours.periodic import make_cycle_task
+
+    return make_cycle_task(system, config, period)
+
+
+def _shown(name: str, period: int) -> str:
+    return name if period == 1 else f"{name}, its period-{period} orbit"
 
 
 # ---------------------------------------------------------------------------------------- commands
@@ -474,6 +510,8 @@ def _cmd_estimate(args) -> int:
 
     name = args.system or "gumowski-mira"
     spec = registry.resolve(name)
+    if args.period is not None and args.period > 1:
+        return _estimate_orbit(args, spec)
     config = _config_from(args, base=dict(spec.settings))
     started = time.perf_counter()
     system = spec.build(config)
@@ -518,6 +556,43 @@ def _cmd_estimate(args) -> int:
     return 0
 
 
+def _estimate_orbit(args, spec) -> int:
+    """``estimate --period P``: Sec. II for the period-P orbit (:func:`chaos_naf.ours.periodic.estimate_orbit`)."""
+    from ..ours.periodic import estimate_orbit
+
+    period = args.period
+    config = _config_from(args, base=_settings_of(spec, "paper", period))
+    started = time.perf_counter()
+    system = spec.build(config)
+    try:
+        estimate = estimate_orbit(system, period, n_initial=config.observe_initial, n_steps=config.observe_steps,
+                                  eps=config.eps, p=config.p, seed=config.region_seed, init_low=config.init_low,
+                                  init_high=config.init_high, link_distance=float(config.region_half_width))
+    except ValueError as error:  # no orbit of that period in the data
+        raise CliError(str(error)) from None
+    wall = time.perf_counter() - started
+    data = {
+        "system": spec.name, "period": period, "orbit": estimate.points.tolist(),
+        "n_kept": int(len(estimate.samples)), "n_observed": int(estimate.n_observed),
+        "half_width": config.region_half_width,
+        "clusters": [{"mean": mean.tolist(), "size": int(size), "successor": int(next_)}
+                     for mean, size, next_ in zip(estimate.cluster_means, estimate.cluster_sizes, estimate.successors)],
+        "eps": config.eps, "p": "inf" if config.p == np.inf else config.p, "seed": config.region_seed,
+        "wall_time_s": wall,
+    }
+    if args.json:
+        print(dumps_json(data))
+        return 0
+    print(f"{spec.label}: estimated period-{period} orbit, in the map's order (F(x_hat_i) ~ x_hat_i+1):")
+    for i, point in enumerate(data["orbit"], 1):
+        print(f"  x_hat_{i} = [" + ", ".join(f"{v:.4f}" for v in point) + "]")
+    print(f"kept states (Eq. 2 for F^{period}, eps={config.eps}, p={data['p']}): {data['n_kept']} of "
+          f"{data['n_observed']} observed updates, {len(data['clusters'])} clusters")
+    print(f"region D: the {period} boxes of half-width {config.region_half_width} around these points "
+          f"({wall:.2f} s)")
+    return 0
+
+
 def _tensorboard_checked(logdir: Path | None) -> None:
     """Refuse ``--tensorboard LOGDIR`` before any work: the tensorboard package missing, or a
     LOGDIR that is not a folder and cannot be one."""
@@ -559,7 +634,8 @@ def _cmd_train(args) -> int:
     lo_hi = ci99["capture_fraction"]
     print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
           + (f" (99% Wilson interval {lo_hi[0]:.3f}..{lo_hi[1]:.3f} over the learner-start pairs)" if lo_hi else "")
-          + f", final distance to the true fixed point {_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
+          + f", final distance to the true {'fixed point' if summary.get('period', 1) == 1 else 'orbit'} "
+            f"{_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
           + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
     return 0
 
@@ -612,8 +688,10 @@ def _fmt(value, spec=".4f") -> str:
 
 
 def _print_table(data: dict) -> None:
+    period = data.get("period") or 1
+    target = f"x_hat_f = {data['fixed_point']}" if period == 1 else f"period-{period} orbit {data['orbit']}"
     print(f"{len(data['learners'])} controller(s) from {data['dir']}; {data['starts']} random starts "
-          f"(seed {data['seed']}), {data['steps']} steps; x_hat_f = {data['fixed_point']}")
+          f"(seed {data['seed']}), {data['steps']} steps; {target}")
     header = (f"{'seed':>6} {'capture':>8} {'d_true':>9} {'d_est':>9} {'|u|':>9}   "
               f"{'x0=[0.2,1.8] -> final state':>28} {'d_true':>9} {'d_est':>9} {'|u|':>9}")
     print(header)
@@ -635,8 +713,9 @@ def _print_table(data: dict) -> None:
           f"{'':>28} {_fmt(mean['paper_start_distance_to_true_fixed_point'], '.2e'):>9} "
           f"{_fmt(mean['paper_start_distance_to_estimate'], '.2e'):>9} "
           f"{_fmt(mean['paper_start_final_abs_u'], '.2e'):>9}")
-    print("capture: fraction of random starts ending in D; d_true / d_est: final distance to the nearest true "
-          "fixed point / to x_hat_f (over captured starts); |u|: final input")
+    truth = "true fixed point / to x_hat_f" if period == 1 else "point of the true orbit / of the estimated one"
+    print(f"capture: fraction of random starts ending in D; d_true / d_est: final distance to the nearest {truth} "
+          "(over captured starts); |u|: final input")
 
 
 def _figures_folder(args) -> Path:

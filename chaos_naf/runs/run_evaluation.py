@@ -80,14 +80,21 @@ def open_run(folder: str | os.PathLike) -> OpenRun:
 def evaluate_controller(controller: Controller, system: ControlledMap, starts: np.ndarray, steps: int) -> dict:
     """Greedy metrics from the system's reference start (x0 = [0.2, 1.8], Fig. 7) and from
     ``starts`` (B, n) for one controller, through the package's one closed-loop engine."""
-    from ..paper.evaluation import closed_loop, closed_loop_metrics, true_fixed_points_or_none
+    from ..paper.algorithm import true_points_or_none
+    from ..paper.evaluation import closed_loop, closed_loop_metrics
     from ..paper.reward import QuadraticReward
 
     region = controller.region
-    true_points = true_fixed_points_or_none(system)
+    true_points = true_points_or_none(system, region)   # a periodic orbit's: its true points
     config = controller.metadata.get("config") or {}
-    reward = QuadraticReward(config.get("m1", Config.m1) * np.eye(system.state_dim),
-                             config.get("m2", Config.m2) * np.eye(system.input_dim), config.get("q", Config.q))
+    weights = (config.get("m1", Config.m1) * np.eye(system.state_dim),
+               config.get("m2", Config.m2) * np.eye(system.input_dim), config.get("q", Config.q))
+    if controller.period > 1:       # Eq. (6) against the orbit's next point
+        from ..ours.periodic import CycleReward
+
+        reward = CycleReward(region, *weights)
+    else:
+        reward = QuadraticReward(*weights)
     loop = closed_loop(system, controller, starts, steps, region=region, reward=reward)
     metrics = {k: float(v[0]) for k, v in closed_loop_metrics(loop, region, true_points).items()}
     row = {"capture_fraction": metrics["capture_fraction"], "mean_reward": metrics["mean_reward"],
@@ -112,7 +119,8 @@ def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, st
     with ``seed``), for ``steps`` steps each (None: the training's K). Returns what
     ``chaos-naf evaluate --json DIR --starts STARTS --seed SEED --steps STEPS`` prints, as JSON
     reads it (lists, numbers, None for NaN or infinity): ``dir``, ``starts``, ``seed``, ``steps``,
-    ``fixed_point``, ``learners`` (one object per controller), ``mean``, ``ci99`` and ``n_finite``
+    ``fixed_point``, ``period`` and ``orbit`` (the estimated orbit; a fixed point is period 1; for
+    a periodic orbit the distances are to its nearest point), ``learners`` (one object per controller), ``mean``, ``ci99`` and ``n_finite``
     over the controllers (:data:`EVALUATION_KEYS`). The defaults are the command's. A folder that is
     not a valid run is refused with a one-line :class:`RunFolderError` (a ``ValueError``)."""
     from ..paper.evaluation import random_starts
@@ -134,7 +142,8 @@ def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, st
     LOGGER.debug("evaluated %d controller(s) from %d starts for %d steps", len(rows), starts, steps)
     mean, ci99, count = aggregate(rows, EVALUATION_KEYS, trials=starts)
     data = {"dir": str(run.folder), "starts": starts, "seed": seed, "steps": steps,
-            "fixed_point": run.summary.get("fixed_point"), "learners": rows, "mean": mean, "ci99": ci99,
+            "fixed_point": run.summary.get("fixed_point"), "period": int(run.summary.get("period") or 1),
+            "orbit": run.summary.get("orbit"), "learners": rows, "mean": mean, "ci99": ci99,
             "n_finite": count}
     return json.loads(dumps_json(data))
 

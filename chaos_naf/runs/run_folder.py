@@ -27,6 +27,7 @@ import os
 import re
 import shutil
 from pathlib import Path, PurePath
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -34,9 +35,16 @@ from .. import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
 from ..paper.files import dumps_json, write_text_atomically
-from .outcomes import aggregate, mean_and_interval
+from .outcomes import aggregate, mean_and_interval, share_and_interval  # noqa: F401 (TEMP until helpers land)
 from .publishing import (MAX_SUMMARY_BYTES, SUMMARY_FORMAT, RunFolderError, RunWriter, check_path_text, tree,
                          keep_beside)
+
+if TYPE_CHECKING:
+    from ..ours.methods import Config
+    from ..paper.algorithm import BehaviourHook
+    from ..paper.config import AlgorithmConfig
+    from ..paper.systems import ControlledMap
+    from ..paper.task import Task
 
 __all__ = ["RunFolderError", "FINAL_METRICS", "write_run", "train_run", "train_into", "publish_result", "read_summary", "learner_rows",
            "path_inside", "load_controllers", "check_evaluation_fits", "check_consistent", "run_system_record",
@@ -84,7 +92,7 @@ def _keep_learners(result: TrainingResult, temporary: Path, out: Path) -> Path |
     return None
 
 
-def run_size_estimate(config, n_learners: int, state_dim: int = 2, input_dim: int = 1) -> int:
+def run_size_estimate(config: AlgorithmConfig, n_learners: int, state_dim: int = 2, input_dim: int = 1) -> int:
     """Bytes a run folder of ``n_learners`` learners takes (an upper estimate): the controller
     files (weights and metadata), ``history.npz``, ``summary.json`` and the progress log."""
     widths = [state_dim, *config.hidden, 1 + input_dim + input_dim * (input_dim + 1) // 2]
@@ -114,7 +122,7 @@ def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
     return rows
 
 
-def write_run(result: TrainingResult, out, *, overwrite: bool = True) -> dict:
+def write_run(result: TrainingResult, out: str | os.PathLike, *, overwrite: bool = True) -> dict:
     """Write ``result`` as a run folder ``out`` (through :class:`RunWriter`: the lock, a temporary
     sibling ``.OUT.tmp-HOST-PID-RANDOM`` renamed at the end, see :func:`_publish`); an existing
     ``out`` is replaced when ``overwrite`` and it is a run holding nothing else, else a non-empty
@@ -123,7 +131,8 @@ def write_run(result: TrainingResult, out, *, overwrite: bool = True) -> dict:
         return publish_result(run, result)
 
 
-def train_run(config, seeds, out, *, task=None, overwrite: bool = False, progress: bool = True, hooks=()) -> dict:
+def train_run(config: Config, seeds: Sequence[int], out: str | os.PathLike, *, task: Task | None = None,
+              overwrite: bool = False, progress: bool = True, hooks: Sequence[BehaviourHook] = ()) -> dict:
     """Train and write the run folder ``out`` as ``chaos-naf train`` does: the lock, the temporary
     folder with the live progress log, then ``summary.json``, ``history.npz``, ``progress.csv`` and
     the controllers, moved into place (:class:`RunWriter`, :func:`train_into`). ``task``: default
@@ -135,7 +144,8 @@ def train_run(config, seeds, out, *, task=None, overwrite: bool = False, progres
         return train_into(run, config, seeds, task, progress=progress, hooks=hooks)[1]
 
 
-def train_into(run: RunWriter, config, seeds, task, *, progress: bool = False, hooks=(), started=None) -> tuple:
+def train_into(run: RunWriter, config: Config, seeds: Sequence[int], task: Task, *, progress: bool = False,
+               hooks: Sequence[BehaviourHook] = (), started: Callable[[Path], object] | None = None) -> tuple:
     """Train ``config`` on ``task`` for ``seeds`` with the progress log in the temporary folder of
     ``run`` (``progress.csv``: :class:`~chaos_naf.runs.progress_log.CsvProgressLog`) and ``hooks``,
     the greedy evaluations where they run best (:func:`~chaos_naf.runs.parallel.evaluations_on_cores`),
@@ -143,6 +153,7 @@ def train_into(run: RunWriter, config, seeds, task, *, progress: bool = False, h
     called once the progress log exists, before training. What ``chaos-naf train`` and
     :func:`train_run` do."""
     from ..ours.methods import train
+    from ..ours.periodic import train_cycle
     from .parallel import evaluations_on_cores
     from .progress_log import CsvProgressLog
 
@@ -154,8 +165,11 @@ def train_into(run: RunWriter, config, seeds, task, *, progress: bool = False, h
         raise RunFolderError(f"cannot write the progress log {str(path)!r}: {error}") from None
     if started is not None:
         started(path)
-    result = train(config, seeds, task=task, progress=progress, hooks=[log, *hooks],
-                   evaluations=evaluations_on_cores(config, task.system))
+    if getattr(task.region, "period", 1) > 1:      # a periodic orbit (ours): its own training, on one core
+        result = train_cycle(config, seeds, task, progress=progress, hooks=[log, *hooks])
+    else:
+        result = train(config, seeds, task=task, progress=progress, hooks=[log, *hooks],
+                       evaluations=evaluations_on_cores(config, task.system))
     return result, publish_result(run, result)
 
 
@@ -172,12 +186,14 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
     on any failure); the summary lists every file in it as the run's."""
     (folder / "controllers").mkdir()
     np.savez(folder / "history.npz", **{k: np.asarray(v) for k, v in result.history.items()})
-    names = []
+    names, first = [], None
     width = max(3, len(str(len(seeds) - 1)))
     for i in range(len(seeds)):
         name = f"controllers/learner_{i:0{width}d}.pt"
-        Controller.from_training(result, i).save(folder / name)
+        controller = Controller.from_training(result, i)
+        controller.save(folder / name)
         names.append(name)
+        first = controller if first is None else first
     rows = learner_rows(result, names)
     mean, ci99, count = aggregate(rows, FINAL_METRICS, trials=config.final_eval_starts)
     curve = np.asarray(result.history["learning_curve"], dtype=float)
@@ -187,8 +203,10 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
         "format": SUMMARY_FORMAT, "format_version": 1,
         "package_version": __version__,
         "method": config.method,
-        "fixed_point": list(result.task.region.center),
+        "fixed_point": first.metadata["fixed_point"],
         "region": result.task.region.to_dict(),
+        "period": first.period,
+        "orbit": first.orbit.tolist(),
         "region_estimate": None if estimate is None else {
             "n_kept": int(len(estimate.samples)), "n_observed": int(estimate.n_observed),
             "clusters": [{"mean": m_.tolist(), "size": int(s_)}
@@ -215,7 +233,7 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
     return summary
 
 
-def path_inside(folder, relative, what: str = "path") -> Path:
+def path_inside(folder: str | os.PathLike, relative: str, what: str = "path") -> Path:
     """``folder / relative`` with every symbolic link resolved, refused (:class:`RunFolderError`)
     when ``relative`` is not a non-empty relative path or resolves outside ``folder``."""
     root = Path(folder).resolve()
@@ -231,7 +249,7 @@ def path_inside(folder, relative, what: str = "path") -> Path:
     return resolved
 
 
-def read_summary(folder) -> dict:
+def read_summary(folder: str | os.PathLike) -> dict:
     """The ``summary.json`` of a run folder, checked for what ``evaluate`` needs: a JSON object
     (at most :data:`MAX_SUMMARY_BYTES`, inside the folder) with a non-empty list of learners, each
     naming its controller file by a relative path, and a ``config`` and ``system`` that are
@@ -284,7 +302,7 @@ def _short(value, limit: int = 120) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
-def check_consistent(summary: dict, metadata: list, folder) -> None:
+def check_consistent(summary: dict, metadata: list, folder: str | os.PathLike) -> None:
     """Refuse (:class:`RunFolderError`, one line) a summary that contradicts the metadata of its
     controller files: ``metadata`` holds ``(row, controller metadata)`` for the learners of
     ``summary``, the truth for the system (name and parameters), the configuration, the region,
@@ -340,7 +358,7 @@ def run_system_record(summary: dict, metadata: list) -> dict:
     return record
 
 
-def load_controllers(folder, summary: dict) -> list:
+def load_controllers(folder: str | os.PathLike, summary: dict) -> list:
     """``(row, Controller)`` for every learner of ``summary``: each controller file read only from
     inside ``folder`` (:func:`path_inside`), checked by :meth:`Controller.load` and its recorded
     reward weights, and the summary checked against the files (:func:`check_consistent`).
@@ -371,7 +389,7 @@ def load_controllers(folder, summary: dict) -> list:
     return loaded
 
 
-def check_controllers_fit(folder, loaded: list, system) -> None:
+def check_controllers_fit(folder: str | os.PathLike, loaded: list, system: ControlledMap) -> None:
     """Refuse (:class:`RunFolderError`) a controller whose state and input dimensions are not
     ``system``'s."""
     for row, controller in loaded:
@@ -382,7 +400,8 @@ def check_controllers_fit(folder, loaded: list, system) -> None:
                                  f"{system.input_dim}")
 
 
-def check_evaluation_fits(starts: int, system, *, steps: int = 0, burn_in: int = 0, controllers: int = 1) -> None:
+def check_evaluation_fits(starts: int, system: ControlledMap, *, steps: int = 0, burn_in: int = 0,
+                          controllers: int = 1) -> None:
     """Refuse (:class:`RunFolderError`) closed loops of ``starts`` starts whose arrays cannot fit in
     this machine's memory, or whose steps (``burn_in`` once, then ``steps`` per controller) exceed
     :data:`~chaos_naf.paper.config.MAX_WORK`, before any is allocated."""

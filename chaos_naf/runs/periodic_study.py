@@ -1,0 +1,88 @@
+"""The computations of the book's chapter on periodic orbits, cached (:mod:`chaos_naf.runs.memo`).
+
+:func:`orbit_study` trains learners of one method on one orbit with the book's settings for it
+(:func:`chaos_naf.ours.periodic.train_orbit`) and measures them; what the chapter plots and quotes
+comes back as arrays, read from ``cache_dir`` when a previous execution stored them.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..ours import periodic
+from ..ours.systems_registry import resolve
+from ..paper.algorithm import LearnerStreams
+from ..paper.evaluation import closed_loop, random_starts
+from .memo import compute_all, computation
+
+__all__ = ["EXACT_DISTANCE", "EXACT_INPUT", "orbit_study", "study_key"]
+
+#: A start is held *to rounding* when the last p states lie within this of the true orbit ...
+EXACT_DISTANCE = 1e-9
+#: ... with a steady input below this.
+EXACT_INPUT = 1e-12
+
+
+def study_key(system: str, period: int, method: str, seeds: Sequence[int], starts: int) -> dict:
+    config = periodic.default_config(system, period, method)
+    return {"system": system, "period": int(period), "method": method, "seeds": [int(s) for s in seeds],
+            "starts": int(starts), "config": config.fingerprint()}
+
+
+def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts: int) -> dict:
+    result = periodic.train_orbit(system, period, method, seeds=seeds)
+    task, config = result.task, result.config
+    plant, region = task.system, task.region
+    truth = periodic.true_orbit(plant, region.points)
+    streams = [LearnerStreams(seed) for seed in result.trained_seeds]
+    x0 = random_starts(plant, [s.eval for s in streams], starts, config.init_low, config.init_high,
+                       config.start_burn_in)
+    measured = periodic.orbit_metrics(plant, result.act(), region, len(seeds), x0, config.steps_per_behaviour,
+                                      truth)
+    # the learned policy of every learner across each box (first coordinate; the others at the point)
+    line = np.linspace(-1.0, 1.0, 41)
+    d = np.zeros((len(line), plant.state_dim))
+    d[:, 0] = line
+    policy = np.stack([result.act()(np.broadcast_to(region.observation(np.full(len(line), i), d),
+                                                    (len(seeds), len(line), region.obs_dim)).copy())[..., 0]
+                       for i in range(region.period)], axis=1)                  # (E, p, 41)
+    # learner 0's time response from its first start
+    from ..paper.evaluation import GreedyPolicy
+
+    single = periodic.cycle_act(result.network.of_learners([0]), region, result.bias[:1], result.controller_precision)
+    loop = closed_loop(plant, GreedyPolicy(single, region, 1, plant.input_dim), x0[0, :1], 400, record=True)
+    samples = task.estimate.samples
+    pick = np.random.default_rng(0).permutation(len(samples))[:3000]
+    E = len(seeds)
+
+    def per_learner(name, default):
+        value = getattr(result, name, None)
+        return np.asarray(value if value is not None else np.full(E, default))
+
+    return {"estimate": region.points, "truth": truth, "half_width": region.half,
+            "multipliers": periodic.orbit_multipliers(plant, truth),
+            "samples": samples[pick], "cluster_means": task.estimate.cluster_means,
+            "orbit_clusters": task.estimate.orbit_clusters, "n_observed": np.array(task.estimate.n_observed),
+            "captured": measured["captured"], "distance": measured["distance"], "abs_u": measured["abs_u"],
+            "policy_line": line, "policy": policy, "bias": result.bias,
+            "response": loop.trajectory[:, 0], "response_inputs": loop.inputs[:, 0],
+            "self_check_passed": per_learner("self_check_passed", False).astype(bool),
+            "certified_distance": per_learner("certified_distance", np.inf).astype(float),
+            "attempts": per_learner("attempts", 1).astype(np.int64),
+            "first_policy_capture": per_learner("first_attempt_policy_capture", np.nan).astype(float),
+            "wall_time_s": np.array(result.wall_time_s)}
+
+
+def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], starts: int = 64,
+                cache_dir="_cache") -> dict:
+    """Train ``method`` on the period-``period`` orbit of ``system`` for ``seeds`` (the book's
+    settings) and measure every learner from ``starts`` random starts: arrays (see :func:`_compute`),
+    computed once and read from ``cache_dir`` afterwards."""
+    resolve(system)
+    seeds = [int(s) for s in seeds]
+    job = computation("periodic-orbit", study_key(system, period, method, seeds, starts),
+                      lambda: _compute(system, period, method, seeds, starts), cache_dir,
+                      required=("captured", "distance", "abs_u", "truth"), sources=("runs/periodic_study.py",))
+    (arrays, _), = compute_all([job])
+    return arrays
