@@ -1,7 +1,7 @@
 # Table of contents: the intro page, then the chapters in reading order. Chapters are numbered,
 # so the book's own figures read "Fig. 2.1" and never clash with the paper's "Fig. 5".
-# Chapters 1-6 reproduce the paper; chapters 7-12 are ours (baselines, more systems, the Rossler
-# return map, periodic orbits, robustness, deep-RL agents from Stable-Baselines3).
+# Chapters 1-6 reproduce the paper; chapters 7-13 are ours (baselines, more systems, the Rossler
+# return map, periodic orbits, robustness, deep-RL agents from Stable-Baselines3, the dysts catalogue).
 format: jb-book
 root: book/intro
 options:
@@ -19,3 +19,4 @@ chapters:
   - file: book/10_periodic_orbits
   - file: book/11_robustness
   - file: book/12_deep_rl_baselines
+  - file: book/13_dysts_catalogue

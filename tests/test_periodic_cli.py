@@ -75,3 +75,16 @@ def test_the_orbit_environment_is_the_learners_task():
     check_env(env.unwrapped, skip_render_check=True)
     observation, _ = env.reset(seed=0)
     assert observation.shape == (1 + 2,) and observation[1:].sum() == 1.0      # deviation, then the code
+
+
+def test_every_orbit_the_book_trains_has_its_registered_environment():
+    import gymnasium
+
+    import chaos_naf  # noqa: F401 - registers the ids
+    from chaos_naf.ours.systems_registry import ORBIT_ENVS
+
+    # the Gumowski-Mira map's attractor holds no period-2 orbit (chapter 10): no environment for it
+    assert set(ORBIT_ENVS) == {orbit for orbit in periodic.ORBIT_SETTINGS if orbit[0] != "gumowski-mira"}
+    env = gymnasium.make(ORBIT_ENVS[("henon", 2)])
+    observation, _ = env.reset(seed=1)
+    assert observation.shape == (2 + 2,) and env.spec.max_episode_steps == 1500

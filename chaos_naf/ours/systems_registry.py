@@ -9,7 +9,14 @@ name                plant                                           units      g
 ``henon``           :class:`~chaos_naf.ours.maps.Henon`              D          ``chaos_naf/Henon-v0``
 ``logistic``        :class:`~chaos_naf.ours.maps.Logistic`           D          ``chaos_naf/Logistic-v0``
 ``rossler``         :class:`~chaos_naf.ours.flows.RosslerReturnMap`  own        ``chaos_naf/RosslerReturnMap-v0``
+``dysts:NAME``      :class:`~chaos_naf.ours.catalogue.DystsMap`      D          ``chaos_naf/DystsNAME-v0``
 ==================  ==============================================  =========  =============================
+
+``dysts:NAME`` is any map of the `dysts` catalogue (:data:`~chaos_naf.ours.catalogue.MAP_NAMES`,
+chapter 13), resolved by :func:`resolve` and kept out of :data:`SYSTEMS`, which lists the package's
+own maps. Its settings are those of a new map: chapter 8's schedule and units, with the start box,
+the half-width of D and ``eps`` from the map's uncontrolled orbit
+(:func:`~chaos_naf.ours.catalogue.map_settings`), computed when first asked for.
 
 The settings are the book's: the paper's for Gumowski–Mira (chapters 1–6), chapter 8's ``MAPS``,
 ``OBSERVE``, ``COMMON`` and ``PROBES`` for Hénon and the logistic map, chapter 9's ``COMMON`` for
@@ -21,7 +28,8 @@ with ``h`` the half-width of D, so that D is the paper's box ``||z||_inf <= 1``;
 ``eps`` and the half-width are converted to match. Chapter 8 shows that the NAF learns Hénon and
 the logistic map only so (no learner of the paper's method holds either map in its own units).
 
-Importing this module is light (numpy only); the maps are imported when first built.
+Importing this module is light (numpy only); the maps are imported when first built, and dysts
+when a ``dysts:NAME`` entry's settings are first read.
 """
 from __future__ import annotations
 
@@ -33,8 +41,9 @@ import numpy as np
 
 from ..paper.config import AlgorithmConfig
 
-__all__ = ["SystemSpec", "SYSTEMS", "UNITS", "resolve", "default_config", "build_task", "system_from_record",
-           "spec_for_record", "make_env", "register_envs", "episode_steps"]
+__all__ = ["SystemSpec", "SYSTEMS", "UNITS", "DYSTS_PREFIX", "MAX_KEPT_STATES", "ORBIT_ENVS", "resolve", "default_config",
+           "build_task", "rescaled_task_parts", "estimate_region", "system_from_record", "spec_for_record",
+           "make_env", "register_envs", "episode_steps"]
 
 #: The units a learner may see its plant in (see the module's docstring).
 UNITS = ("own", "D")
@@ -66,8 +75,11 @@ class SystemSpec:
         return getattr(importlib.import_module(self.module), self.class_name)
 
     def build(self, config: AlgorithmConfig | None = None):
-        """The plant with the book's parameters (Gumowski–Mira: ``config.b`` and ``config.eta``)."""
+        """The plant with the book's parameters (Gumowski–Mira: ``config.b`` and ``config.eta``; a
+        ``dysts:NAME`` map: its dysts parameters and the input gain of a new map)."""
         cls = self.plant_class()
+        if self.name.startswith(DYSTS_PREFIX):
+            return cls(self.name[len(DYSTS_PREFIX):])
         if self.name == "gumowski-mira":
             config = AlgorithmConfig() if config is None else config
             return cls(b=config.b, eta=config.eta)
@@ -102,15 +114,66 @@ SYSTEMS: "OrderedDict[str, SystemSpec]" = OrderedDict((spec.name, spec) for spec
 ))
 
 
+#: The prefix of the names of the dysts catalogue's maps (``dysts:Henon``).
+DYSTS_PREFIX = "dysts:"
+
+
+class _MapSettings(Mapping):
+    """The settings of a new map ``dysts:NAME``, computed from its uncontrolled orbit when first read."""
+
+    def __init__(self, map_name: str):
+        self.map_name = map_name
+        self._values: dict | None = None
+
+    def _settings(self) -> dict:
+        if self._values is None:
+            from .catalogue import map_settings
+
+            found = map_settings(self.map_name)
+            self._values = dict(init_low=found["init_low"], init_high=found["init_high"],
+                                region_half_width=found["region_half_width"], eps=found["eps"], **_CHAPTER_8)
+        return self._values
+
+    def __getitem__(self, key):
+        return self._settings()[key]
+
+    def __iter__(self):
+        return iter(self._settings())
+
+    def __len__(self) -> int:
+        return len(self._settings())
+
+
+_DYSTS_SPECS: dict[str, SystemSpec] = {}
+
+
+def _dysts_spec(name: str) -> SystemSpec:
+    """The entry of ``dysts:NAME`` (one object per name, built on first use)."""
+    from .catalogue import MAP_NAMES
+
+    map_name = name[len(DYSTS_PREFIX):]
+    if map_name not in MAP_NAMES:
+        raise ValueError(f"unknown dysts map {map_name!r}; expected one of {', '.join(MAP_NAMES)}")
+    if name not in _DYSTS_SPECS:
+        _DYSTS_SPECS[name] = SystemSpec(
+            name, f"{map_name} (dysts)", name, "chaos_naf.ours.catalogue", "DystsMap", f"chaos_naf/Dysts{map_name}-v0",
+            _MapSettings(map_name), {"bias-removal": dict(probe_steps=1000)}, "D", "13",
+            f"dysts' {map_name} map, its published parameters; the settings of a new map (chapter 13)")
+    return _DYSTS_SPECS[name]
+
+
 def resolve(name: str) -> SystemSpec:
-    """The entry of ``name``: a command-line name (``rossler``) or a plant's own name
-    (``rossler-return-map``)."""
+    """The entry of ``name``: a command-line name (``rossler``, ``dysts:Henon``) or a plant's own
+    name (``rossler-return-map``)."""
     if name in SYSTEMS:
         return SYSTEMS[name]
     for spec in SYSTEMS.values():
         if spec.system_name == name:
             return spec
-    raise ValueError(f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)}")
+    if isinstance(name, str) and name.startswith(DYSTS_PREFIX):
+        return _dysts_spec(name)
+    raise ValueError(f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)} or {DYSTS_PREFIX}NAME "
+                     f"(a map of dysts.maps)")
 
 
 def episode_steps(name: str) -> int:
@@ -133,9 +196,7 @@ def build_task(name: str, config, units: str | None = None):
     Returns ``(learner_config, task)``: with units ``own`` the config itself and
     ``make_task(config, system=plant)``; with units ``D`` (default: the map's) the config in the
     rescaled units and the task of the :class:`~chaos_naf.ours.maps.Rescaled` plant (see the module)."""
-    from ..paper.region import estimate_fixed_points
     from ..paper.task import make_task
-    from .maps import Rescaled
 
     spec = resolve(name)
     units = spec.units if units is None else units
@@ -144,15 +205,38 @@ def build_task(name: str, config, units: str | None = None):
     plant = spec.build(config)
     if units == "own":
         return config, make_task(config, system=plant)
-    estimate = estimate_fixed_points(plant, n_initial=config.observe_initial, n_steps=config.observe_steps,
-                                     eps=config.eps, p=config.p, seed=config.region_seed,
-                                     init_low=config.init_low, init_high=config.init_high)
+    learner_config, scaled, _ = rescaled_task_parts(plant, config)
+    return learner_config, make_task(learner_config, system=scaled)
+
+
+#: At most this many states kept by Eq. (2) are clustered (single linkage needs their pairwise distances).
+MAX_KEPT_STATES = 20000
+
+
+def estimate_region(plant, config):
+    """Sec. II's estimate of ``plant``'s fixed points with ``config``'s settings
+    (:func:`~chaos_naf.paper.region.estimate_fixed_points`). Raises ValueError where no state
+    satisfies Eq. (2), or more than :data:`MAX_KEPT_STATES` do (``eps`` too large for the map)."""
+    from ..paper.region import estimate_fixed_points
+
+    return estimate_fixed_points(plant, n_initial=config.observe_initial, n_steps=config.observe_steps,
+                                 eps=config.eps, p=config.p, seed=config.region_seed, init_low=config.init_low,
+                                 init_high=config.init_high, max_kept=MAX_KEPT_STATES)
+
+
+def rescaled_task_parts(plant, config, estimate=None):
+    """What a learner of ``config`` (plant units) sees of ``plant`` in units of D: ``(learner_config,
+    rescaled plant, Sec. II's estimate)``; ``estimate`` (:func:`estimate_region`'s) is computed where
+    not given. Raises ValueError where Sec. II finds no fixed point (:func:`estimate_region`)."""
+    from .maps import Rescaled
+
+    estimate = estimate_region(plant, config) if estimate is None else estimate
     half_width = float(config.region_half_width)
     scaled = Rescaled(plant, estimate.fixed_point, half_width)
     learner_config = config.replace(init_low=tuple(scaled.from_plant(config.init_low).tolist()),
                                     init_high=tuple(scaled.from_plant(config.init_high).tolist()),
                                     region_half_width=1.0, eps=config.eps / half_width)
-    return learner_config, make_task(learner_config, system=scaled)
+    return learner_config, scaled, estimate
 
 
 def spec_for_record(record: Mapping) -> tuple[SystemSpec, str]:
@@ -220,6 +304,12 @@ def make_env(system: str = "gumowski-mira", config=None, task=None, units: str |
     return ControlledMapEnv(config, task, **kwargs)
 
 
+#: The periodic orbits the book trains (chapter 10), by (system, period): their gymnasium ids
+#: (:func:`chaos_naf.ours.periodic.make_orbit_env`; ``max_episode_steps`` = the map's K).
+ORBIT_ENVS = {("henon", 2): "chaos_naf/Henon-P2-v0", ("logistic", 2): "chaos_naf/Logistic-P2-v0",
+              ("logistic", 3): "chaos_naf/Logistic-P3-v0"}
+
+
 def register_envs() -> None:
     """Register every map's gymnasium id with ``max_episode_steps`` = K of its runs (a second call
     does nothing). The Gumowski–Mira id is the paper's own environment class."""
@@ -234,3 +324,8 @@ def register_envs() -> None:
         else:
             gymnasium.register(id=spec.env_id, entry_point="chaos_naf.ours.systems_registry:make_env",
                                kwargs={"system": spec.name}, max_episode_steps=spec.steps_per_behaviour)
+    for (name, period), env_id in ORBIT_ENVS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point="chaos_naf.ours.periodic:make_orbit_env",
+                               kwargs={"system": name, "period": period},
+                               max_episode_steps=SYSTEMS[name].steps_per_behaviour)

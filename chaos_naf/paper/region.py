@@ -335,13 +335,21 @@ def cluster_states(samples: np.ndarray, link_distance: float):
 
 def estimate_fixed_points(system: ControlledMap, *, n_initial: int = 20000, n_steps: int = 4000,
                           eps: float = 0.02, p=1, seed: int = 0, init_low=(-3.0, -3.0),
-                          init_high=(3.0, 3.0), link_distance: float = 0.3) -> RegionEstimate:
+                          init_high=(3.0, 3.0), link_distance: float = 0.3,
+                          max_kept: int | None = None) -> RegionEstimate:
     """Sec. II: keep near-stationary uncontrolled states (Eq. 2), cluster them and average each
     cluster (Eq. 3). Defaults: the paper's ``eps = 0.02``, ``p = 1``; the amount of data, the
     initial box and the clustering distance are not in the paper (our choices: 8·10^7 updates gave
-    a few hundred kept states; [-3, 3]^2 lies in the attractor's basin)."""
+    a few hundred kept states; [-3, 3]^2 lies in the attractor's basin). ``max_kept``: a
+    ``ValueError`` where Eq. (2) keeps more states than that (``eps`` too large for the map: it no
+    longer singles out near-stationary states, and clustering them would need their pairwise
+    distances)."""
     rng = np.random.default_rng(seed)
     samples = collect_near_fixed_states(system, n_initial=n_initial, n_steps=n_steps, eps=eps, p=p,
                                         rng=rng, init_low=init_low, init_high=init_high)
+    observed = int(n_initial) * int(n_steps)
+    if max_kept is not None and len(samples) > max_kept:
+        raise ValueError(f"Eq. (2) keeps {len(samples)} of {observed} states (more than {max_kept}): "
+                         f"eps = {eps:g} does not single out near-stationary states")
     labels, means, sizes = cluster_states(samples, link_distance)
-    return RegionEstimate(samples, labels, means, sizes, int(n_initial) * int(n_steps))
+    return RegionEstimate(samples, labels, means, sizes, observed)

@@ -506,7 +506,7 @@ def _shown(name: str, period: int) -> str:
 # ---------------------------------------------------------------------------------------- commands
 def _cmd_estimate(args) -> int:
     from ..ours import systems_registry as registry
-    from ..paper.region import BoxRegion, estimate_fixed_points
+    from ..paper.region import BoxRegion
 
     name = args.system or "gumowski-mira"
     spec = registry.resolve(name)
@@ -516,10 +516,8 @@ def _cmd_estimate(args) -> int:
     started = time.perf_counter()
     system = spec.build(config)
     try:
-        estimate = estimate_fixed_points(system, n_initial=config.observe_initial, n_steps=config.observe_steps,
-                                         eps=config.eps, p=config.p, seed=config.region_seed,
-                                         init_low=config.init_low, init_high=config.init_high)
-    except ValueError as error:  # e.g. no state satisfied Eq. (2)
+        estimate = registry.estimate_region(system, config)
+    except ValueError as error:  # e.g. no state satisfied Eq. (2), or eps keeps nearly every state
         raise CliError(str(error)) from None
     region = BoxRegion.around(estimate.fixed_point, config.region_half_width)
     wall = time.perf_counter() - started

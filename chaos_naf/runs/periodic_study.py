@@ -16,7 +16,7 @@ from ..paper.algorithm import LearnerStreams
 from ..paper.evaluation import closed_loop, random_starts
 from .memo import compute_all, computation
 
-__all__ = ["EXACT_DISTANCE", "EXACT_INPUT", "orbit_study", "study_key"]
+__all__ = ["EXACT_DISTANCE", "EXACT_INPUT", "orbit_study", "orbit_studies", "study_key"]
 
 #: A start is held *to rounding* when the last p states lie within this of the true orbit ...
 EXACT_DISTANCE = 1e-9
@@ -74,15 +74,30 @@ def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts
             "wall_time_s": np.array(result.wall_time_s)}
 
 
+def _job(system: str, period: int, method: str, seeds: list, starts: int, cache_dir):
+    resolve(system)
+    return computation("periodic-orbit", study_key(system, period, method, seeds, starts),
+                       lambda: _compute(system, period, method, seeds, starts), cache_dir,
+                       required=("captured", "distance", "abs_u", "truth"), sources=("runs/periodic_study.py",))
+
+
 def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], starts: int = 64,
                 cache_dir="_cache") -> dict:
     """Train ``method`` on the period-``period`` orbit of ``system`` for ``seeds`` (the book's
     settings) and measure every learner from ``starts`` random starts: arrays (see :func:`_compute`),
     computed once and read from ``cache_dir`` afterwards."""
-    resolve(system)
-    seeds = [int(s) for s in seeds]
-    job = computation("periodic-orbit", study_key(system, period, method, seeds, starts),
-                      lambda: _compute(system, period, method, seeds, starts), cache_dir,
-                      required=("captured", "distance", "abs_u", "truth"), sources=("runs/periodic_study.py",))
-    (arrays, _), = compute_all([job])
+    (arrays, _), = compute_all([_job(system, period, method, [int(s) for s in seeds], starts, cache_dir)])
     return arrays
+
+
+def orbit_studies(cases: Sequence[tuple], seeds: Sequence[int], starts: int = 64, cache_dir="_cache",
+                  workers: int | None = None) -> dict:
+    """:func:`orbit_study` of every ``(system, period, method)`` of ``cases``, those not stored yet
+    computed side by side in ``workers`` processes (None: every core; each study on one core, so
+    the same numbers as one by one). Returns the arrays by case."""
+    from .parallel import default_workers
+
+    seeds = [int(s) for s in seeds]
+    jobs = [_job(system, period, method, seeds, starts, cache_dir) for system, period, method in cases]
+    done = compute_all(jobs, workers=default_workers() if workers is None else workers)
+    return {tuple(case): arrays for case, (arrays, _) in zip(cases, done)}

@@ -35,7 +35,7 @@ from .. import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
 from ..paper.files import dumps_json, write_text_atomically
-from .outcomes import aggregate, mean_and_interval, share_and_interval  # noqa: F401 (TEMP until helpers land)
+from .outcomes import aggregate, mean_and_interval
 from .publishing import (MAX_SUMMARY_BYTES, SUMMARY_FORMAT, RunFolderError, RunWriter, check_path_text, tree,
                          keep_beside)
 
