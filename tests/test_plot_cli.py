@@ -182,3 +182,39 @@ def test_warnings_are_one_line_and_kept_by_quiet(run_dir, tmp_path, monkeypatch,
     monkeypatch.setattr(run_evaluation, "run_figures", figures)
     assert cli.main(["plot", str(run_dir), "--out", str(tmp_path / "figures"), "-q"]) == 0
     assert capsys.readouterr().err == "chaos-naf: warning: something to know about\n"
+
+
+def test_evaluate_takes_a_training_result_as_the_folder_written_from_it(tmp_path):
+    import chaos_naf
+    from chaos_naf.ours.methods import train
+    from chaos_naf.paper.task import make_task
+    from chaos_naf.runs.run_folder import write_run
+    from conftest import TINY
+
+    config = chaos_naf.Config(**TINY)
+    result = train(config, [4, 5], task=make_task(config), progress=False)
+    write_run(result, tmp_path / "run")
+    in_memory, on_disk = chaos_naf.evaluate(result, starts=4), chaos_naf.evaluate(tmp_path / "run", starts=4)
+    assert in_memory["dir"] is None
+    for key in ("mean", "ci99", "fixed_point", "period", "orbit"):
+        assert in_memory[key] == on_disk[key], key
+    assert [{k: v for k, v in row.items() if k != "controller"} for row in in_memory["learners"]] == \
+        [{k: v for k, v in row.items() if k != "controller"} for row in on_disk["learners"]]
+
+
+def test_write_run_with_its_progress_log_holds_what_the_command_writes(tmp_path):
+    import chaos_naf
+    from chaos_naf.ours.methods import train
+    from chaos_naf.paper.task import make_task
+    from chaos_naf.runs.progress_log import CsvProgressLog
+    from chaos_naf.runs.run_folder import write_run
+    from conftest import TINY
+
+    config = chaos_naf.Config(**TINY)
+    log = tmp_path / "log.csv"
+    result = train(config, [4, 5], task=make_task(config), progress=False, hooks=[CsvProgressLog(log, [4, 5])])
+    summary = write_run(result, tmp_path / "run", progress_log=log)
+    assert "progress.csv" in summary["files"]
+    assert (tmp_path / "run" / "progress.csv").read_bytes() == log.read_bytes()
+    assert set(summary["files"]) == {"summary.json", "history.npz", "progress.csv", "controllers/learner_000.pt",
+                                     "controllers/learner_001.pt"}

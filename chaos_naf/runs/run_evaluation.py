@@ -19,18 +19,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..ours.methods import Config
+from ..paper.algorithm import TrainingResult
+from ..paper.controller import Controller
 from ..paper.files import dumps_json
 from .outcomes import aggregate
 from .publishing import RunFolderError
 from .run_folder import check_controllers_fit, check_evaluation_fits, load_controllers, read_summary, run_system_record
 
 if TYPE_CHECKING:
-    from ..paper.controller import Controller
     from ..paper.evaluation import ControlLaw
     from ..paper.region import BoxRegion
     from ..paper.systems import ControlledMap
 
-__all__ = ["OpenRun", "open_run", "evaluate_controller", "evaluate", "EVALUATION_KEYS", "FIGURES", "capture_outcomes",
+__all__ = ["OpenRun", "open_run", "open_result", "evaluate_controller", "evaluate", "EVALUATION_KEYS", "FIGURES", "capture_outcomes",
            "run_figures", "CAPTURE_TOLERANCE"]
 
 LOGGER = logging.getLogger("chaos_naf")
@@ -46,7 +47,7 @@ class OpenRun:
     """A run folder read and checked: its ``summary``, ``controllers`` (``(row, Controller)`` per
     learner), the recorded ``config`` and the ``system`` it trained on."""
 
-    folder: Path
+    folder: Path | None     #: None for a training result in memory (:func:`open_result`)
     summary: dict
     controllers: list
     config: Config
@@ -75,6 +76,19 @@ def open_run(folder: str | os.PathLike) -> OpenRun:
     LOGGER.debug("read %s: %d controller(s) of %s on %s", os.fspath(folder), len(controllers), config.method,
                  system.name)
     return OpenRun(folder, summary, controllers, config, system)
+
+
+def open_result(result: TrainingResult) -> OpenRun:
+    """A training result in memory seen as the run folder :func:`~chaos_naf.runs.run_folder.write_run`
+    would write from it: a controller per learner (:meth:`Controller.from_training`, the weights
+    that folder's files hold), its config and plant; no folder."""
+    controllers = []
+    for i, seed in enumerate(result.seeds):
+        controller = Controller.from_training(result, i)
+        controllers.append(({"seed": int(seed), "controller": f"learner {i}"}, controller))
+    first = controllers[0][1]
+    summary = {"fixed_point": first.metadata["fixed_point"], "period": first.period, "orbit": first.orbit.tolist()}
+    return OpenRun(None, summary, controllers, result.config, result.task.system)
 
 
 def evaluate_controller(controller: Controller, system: ControlledMap, starts: np.ndarray, steps: int) -> dict:
@@ -113,8 +127,10 @@ def evaluate_controller(controller: Controller, system: ControlledMap, starts: n
     return row
 
 
-def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, steps: int | None = None) -> dict:
-    """Run every controller of the run folder ``run_dir`` greedily from the system's reference start
+def evaluate(run: str | os.PathLike | TrainingResult, starts: int = 16, seed: int = 12345,
+             steps: int | None = None) -> dict:
+    """Run every controller of the run folder ``run`` (or of a training result in memory, as the
+    folder written from it would hold them: :func:`open_result`; ``dir`` is then None) greedily from the system's reference start
     (x0 = [0.2, 1.8] for the paper's map) and from ``starts`` random starts on the attractor (drawn
     with ``seed``), for ``steps`` steps each (None: the training's K). Returns what
     ``chaos-naf evaluate --json DIR --starts STARTS --seed SEED --steps STEPS`` prints, as JSON
@@ -128,7 +144,7 @@ def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, st
 
     starts = check_integer("starts", starts, 1)
     seed = check_integer("seed", seed, 0)
-    run = open_run(run_dir)
+    run = open_result(run) if isinstance(run, TrainingResult) else open_run(run)
     steps = run.config.steps_per_behaviour if steps is None else check_integer("steps", steps, 1)
     check_evaluation_fits(starts, run.system, steps=steps, burn_in=run.config.start_burn_in,
                           controllers=len(run.controllers))
@@ -141,7 +157,7 @@ def evaluate(run_dir: str | os.PathLike, starts: int = 16, seed: int = 12345, st
         rows.append({"seed": row.get("seed"), "controller": row["controller"], **evaluated})
     LOGGER.debug("evaluated %d controller(s) from %d starts for %d steps", len(rows), starts, steps)
     mean, ci99, count = aggregate(rows, EVALUATION_KEYS, trials=starts)
-    data = {"dir": str(run.folder), "starts": starts, "seed": seed, "steps": steps,
+    data = {"dir": None if run.folder is None else str(run.folder), "starts": starts, "seed": seed, "steps": steps,
             "fixed_point": run.summary.get("fixed_point"), "period": int(run.summary.get("period") or 1),
             "orbit": run.summary.get("orbit"), "learners": rows, "mean": mean, "ci99": ci99,
             "n_finite": count}

@@ -122,12 +122,26 @@ def learner_rows(result: TrainingResult, controllers: list[str]) -> list[dict]:
     return rows
 
 
-def write_run(result: TrainingResult, out: str | os.PathLike, *, overwrite: bool = True) -> dict:
+def write_run(result: TrainingResult, out: str | os.PathLike, *, overwrite: bool = True,
+              progress_log: str | os.PathLike | None = None) -> dict:
     """Write ``result`` as a run folder ``out`` (through :class:`RunWriter`: the lock, a temporary
     sibling ``.OUT.tmp-HOST-PID-RANDOM`` renamed at the end, see :func:`_publish`); an existing
     ``out`` is replaced when ``overwrite`` and it is a run holding nothing else, else a non-empty
-    one keeps the new run aside. Returns the summary."""
+    one keeps the new run aside. ``progress_log``: the CSV a
+    :class:`~chaos_naf.runs.progress_log.CsvProgressLog` wrote while ``result`` trained, copied in
+    as ``progress.csv`` (a regular file, read without following a link), so that the folder holds
+    what ``chaos-naf train`` writes (:func:`train_run` does both at once). Returns the summary."""
+    from ..paper.files import read_regular_file
+
+    data = None
+    if progress_log is not None:
+        data = read_regular_file(progress_log, MAX_SUMMARY_BYTES)
+        if data is None:
+            raise RunFolderError(f"progress_log {os.fspath(progress_log)!r} is not a regular file of at most "
+                                 f"{MAX_SUMMARY_BYTES // 2 ** 20} MiB")
     with RunWriter(out, overwrite=overwrite) as run:
+        if data is not None:
+            (run.folder / "progress.csv").write_bytes(data)
         return publish_result(run, result)
 
 
