@@ -22,6 +22,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..paper.region import BoxRegion
 from ..paper.systems import ControlledMap
@@ -32,7 +33,7 @@ __all__ = ["linearize", "identify_affine_model", "dlqr_gain", "OGYController", "
 
 
 # ------------------------------------------------------------------------------------- checks
-def as_gain(K, m: int | None = None, n: int | None = None) -> np.ndarray:
+def as_gain(K: ArrayLike, m: int | None = None, n: int | None = None) -> np.ndarray:
     """A gain as a finite float array of shape (m, n); a vector is one input (m = 1)."""
     K = np.asarray(K, dtype=float)
     if K.ndim == 1:
@@ -45,7 +46,8 @@ def as_gain(K, m: int | None = None, n: int | None = None) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- models
-def linearize(system: ControlledMap, point, u0=0.0, h: float = 1e-6):
+def linearize(system: ControlledMap, point: ArrayLike, u0: ArrayLike = 0.0,
+              h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Central finite differences of the map at ``(point, u0)``, using only ``system.step``:
 
     ``A_ij = (F_i(x* + h e_j, u0) - F_i(x* - h e_j, u0)) / 2h``,
@@ -69,8 +71,8 @@ def linearize(system: ControlledMap, point, u0=0.0, h: float = 1e-6):
     return A, B
 
 
-def identify_affine_model(system: ControlledMap, center, radius, n_samples: int, input_scale: float,
-                          rng: np.random.Generator):
+def identify_affine_model(system: ControlledMap, center: ArrayLike, radius: float, n_samples: int, input_scale: float,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Model-free system identification near ``center`` (ours): observe ``n_samples`` transitions
     ``x -> x' = F(x, u)`` of the black-box plant from states drawn uniformly in the box
     ``||x - center||_inf <= radius`` with small random inputs ``u ~ U(-input_scale, input_scale)``,
@@ -113,7 +115,7 @@ def _system_matrices(A, B):
     return A, B
 
 
-def dlqr_gain(A, B, Q=None, R=None) -> np.ndarray:
+def dlqr_gain(A: ArrayLike, B: ArrayLike, Q: ArrayLike | None = None, R: ArrayLike | None = None) -> np.ndarray:
     """The discrete LQR gain for ``x_{k+1} = A x_k + B u_k`` and the cost ``sum x^T Q x + u^T R u``:
 
     ``K = (R + B^T P B)^{-1} B^T P A`` with ``P`` the stabilising solution of the discrete algebraic
@@ -147,7 +149,7 @@ def dlqr_gain(A, B, Q=None, R=None) -> np.ndarray:
     return K
 
 
-def dfc_eigenvalues(A, B, K) -> np.ndarray:
+def dfc_eigenvalues(A: ArrayLike, B: ArrayLike, K: ArrayLike) -> np.ndarray:
     """Eigenvalues of the linearised delayed-feedback loop (Pyragas 1992, for maps).
 
     With ``e_k = x_k - x*`` and ``u_k = K (x_{k-1} - x_k)``, the loop ``e_{k+1} = A e_k + B u_k`` is,
@@ -168,13 +170,13 @@ def dfc_eigenvalues(A, B, K) -> np.ndarray:
     return np.linalg.eigvals(np.block([[A - BK, BK], [np.eye(n), np.zeros((n, n))]]))
 
 
-def dfc_spectral_radius(A, B, K) -> float:
+def dfc_spectral_radius(A: ArrayLike, B: ArrayLike, K: ArrayLike) -> float:
     """Spectral radius of the linearised delayed-feedback loop (:func:`dfc_eigenvalues`): never
     below 1 where A has an eigenvalue 1."""
     return float(np.abs(dfc_eigenvalues(A, B, K)).max())
 
 
-def dfc_rest_radius(A, B, K) -> float:
+def dfc_rest_radius(A: ArrayLike, B: ArrayLike, K: ArrayLike) -> float:
     """The largest modulus of the delayed-feedback loop's eigenvalues other than the one closest to
     1 (:func:`dfc_eigenvalues`): what a gain can still place, where the constant mode stays at 1."""
     values = dfc_eigenvalues(A, B, K)
@@ -195,17 +197,17 @@ class OGYController:
 
     stateful = False
 
-    def __init__(self, K, target, radius: float, u_max: float = 2.0):
+    def __init__(self, K: ArrayLike, target: ArrayLike, radius: float, u_max: float = 2.0):
         self.K = as_gain(K)
         self.input_dim, self.state_dim = self.K.shape
         self.target = check_vector("target", target, self.state_dim)
         self.radius = check_positive("radius", radius)
         self.u_max = check_positive("u_max", u_max, allow_inf=True)
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         """Nothing to forget: the input depends on the current state only."""
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: ArrayLike) -> np.ndarray:
         x = check_states(x, self.state_dim)
         size = np.abs(x[:, 0] - self.target[0])
         for i in range(1, self.state_dim):
@@ -236,7 +238,7 @@ class DelayedFeedbackController:
 
     stateful = True
 
-    def __init__(self, K, region: BoxRegion | None = None, u_max: float = 2.0):
+    def __init__(self, K: ArrayLike, region: BoxRegion | None = None, u_max: float = 2.0):
         self.K = as_gain(K)
         self.input_dim, self.state_dim = self.K.shape
         if region is not None and not isinstance(region, BoxRegion):
@@ -247,11 +249,11 @@ class DelayedFeedbackController:
         self.u_max = check_positive("u_max", u_max, allow_inf=True)
         self._previous: np.ndarray | None = None
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         """Forget the past: the next call sees ``x_{k-1} = x0`` (its input is then 0 at x0)."""
         self._previous = check_states(x0, self.state_dim).copy()
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: ArrayLike) -> np.ndarray:
         x = check_states(x, self.state_dim)
         previous = x if self._previous is None else self._previous
         if previous.shape != x.shape:

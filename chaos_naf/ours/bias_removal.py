@@ -24,15 +24,23 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, fields
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 import torch
 from tqdm import tqdm
 
 from ..paper.algorithm import Evaluations, LearnerStreams, TrainingResult, greedy_metrics, train, value_extremes
 from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
 from .restarts import CaptureCheckRestarts
+
+if TYPE_CHECKING:
+    from ..paper.algorithm import BehaviourHook, Learners
+    from ..paper.config import AlgorithmConfig
+    from ..paper.evaluation import EnsembleAct
+    from ..paper.network import NAFEnsemble
+    from ..paper.task import Task
 
 __all__ = ["ProbeResult", "CurveFit", "SELF_CHECK_MAX_INPUT", "probe_settled_points", "fixed_point_from_settled",
            "fit_forced_equilibria", "certified_distance", "FixedPointProbe", "closed_loop_fixed_point",
@@ -81,7 +89,7 @@ class BiasRemovalResult(TrainingResult):
             self.restarts = np.zeros(E, dtype=np.int64)
 
     @classmethod
-    def from_stage(cls, stage: TrainingResult, **values) -> "BiasRemovalResult":
+    def from_stage(cls, stage: TrainingResult, **values: Any) -> "BiasRemovalResult":
         """The first stage's result (Algorithm 1 with the method's settings) as this class."""
         base = {f.name: getattr(stage, f.name) for f in fields(TrainingResult)}
         base["final"] = dict(stage.final)
@@ -109,7 +117,7 @@ class BiasRemovalResult(TrainingResult):
         return record
 
 
-def biased_act(network, bias: np.ndarray, precision: str = "float32"):
+def biased_act(network: NAFEnsemble, bias: np.ndarray, precision: str = "float32") -> EnsembleAct:
     """The policy ``mu(s) - bias`` of E learners (``bias`` (E, m)) on states (E, n) or (E, B, n),
     the network evaluated in ``precision``."""
     def act(s, learners=None):
@@ -129,7 +137,7 @@ class ProbeResult(NamedTuple):
     settled: np.ndarray
 
 
-def probe_settled_points(task, network, shift: np.ndarray, start: np.ndarray, steps: int,
+def probe_settled_points(task: Task, network: NAFEnsemble, shift: np.ndarray, start: np.ndarray, steps: int,
                          tolerance: float = 1e-6, precision: str = "float32") -> ProbeResult:
     """Run ``u = mu(s) - shift[i, j]`` for every learner i and probe j (``shift`` of shape
     (E, J, m)) from the states ``start`` (E, n), the network evaluated in ``precision``; a run has
@@ -270,7 +278,8 @@ class FixedPointProbe(NamedTuple):
     history: np.ndarray          #: (E, stages, n) the estimate after every stage
 
 
-def closed_loop_fixed_point(task, network, config, progress: bool = False) -> FixedPointProbe:
+def closed_loop_fixed_point(task: Task, network: NAFEnsemble, config: AlgorithmConfig,
+                            progress: bool = False) -> FixedPointProbe:
     """Steps 1–3 for E learners of any policy: ``network`` needs ``n_learners`` and
     ``act(s, precision)`` on transformed states (E, B, n) or (E, n) (a
     :class:`~chaos_naf.paper.network.NAFEnsemble`, or another agent's policy adapted to it). Uses
@@ -359,7 +368,7 @@ def closed_loop_fixed_point(task, network, config, progress: bool = False) -> Fi
     return FixedPointProbe(estimates, bias, noise, curvature, slope, np.stack(history, axis=1))
 
 
-def find_bias(result, progress: bool = True) -> None:
+def find_bias(result: BiasRemovalResult, progress: bool = True) -> None:
     """Step 4 for every learner of a :class:`BiasRemovalResult`, in place: the fixed point from
     :func:`closed_loop_fixed_point`, then ``u = mu(s) - mu(s_hat*)``. Sets ``result.bias`` (E, m),
     ``result.fixed_point_estimates`` (E, n; NaN where the probes failed, in which case that
@@ -372,7 +381,7 @@ def find_bias(result, progress: bool = True) -> None:
         result.fixed_point_noise, result.curve_curvature, result.curve_slope = found.noise, found.curvature, found.slope
 
 
-def remove_bias(result, progress: bool = True) -> None:
+def remove_bias(result: BiasRemovalResult, progress: bool = True) -> None:
     """:func:`find_bias`, then ``result.final`` re-evaluated for the bias-removed controller."""
     find_bias(result, progress)
     result.final = _greedy_with_bias(result)
@@ -388,7 +397,7 @@ def _greedy_with_bias(result) -> dict:
     return metrics
 
 
-def certified_distance(abs_u, curvature, slope) -> np.ndarray:
+def certified_distance(abs_u: ArrayLike, curvature: ArrayLike, slope: ArrayLike) -> np.ndarray:
     """From the probe data alone: how far from the fixed point an equilibrium of the bias-removed
     loop can lie when its steady input is ``abs_u``. On the fitted forced-equilibrium curve
     ``|u*(d)| = curvature d^2 + slope d`` around the fixed point, the input ``abs_u`` is reached at
@@ -403,7 +412,7 @@ def certified_distance(abs_u, curvature, slope) -> np.ndarray:
     return np.where(np.isfinite(curvature) & np.isfinite(slope), 2 * d, np.inf)
 
 
-def self_check(result) -> np.ndarray:
+def self_check(result: BiasRemovalResult) -> np.ndarray:
     """Truth-free check per learner (E,): in ``config.self_check_runs`` greedy runs of the
     bias-removed controller from random starts on the attractor, does every run end in D with
     ``|u| < SELF_CHECK_MAX_INPUT``? With ``config.self_check_distance`` (float64 probes), every
@@ -426,8 +435,9 @@ def self_check(result) -> np.ndarray:
     return held.all(axis=1)
 
 
-def first_stage(config, seeds, *, task=None, progress: bool = True, initial_params=None, hooks=(),
-                evaluations=Evaluations) -> BiasRemovalResult:
+def first_stage(config: AlgorithmConfig, seeds: Sequence[int], *, task: Task | None = None, progress: bool = True,
+                initial_params: Sequence[torch.Tensor] | None = None, hooks: Sequence[BehaviourHook] = (),
+                evaluations: Callable[[Learners], Evaluations] = Evaluations) -> BiasRemovalResult:
     """The method's training: Algorithm 1 (:func:`~chaos_naf.paper.algorithm.train`, the same
     keywords) with the method's settings and :class:`~chaos_naf.ours.restarts.CaptureCheckRestarts`."""
     restarts = CaptureCheckRestarts(config.restart_checks, config.behaviours)
@@ -436,7 +446,8 @@ def first_stage(config, seeds, *, task=None, progress: bool = True, initial_para
     return BiasRemovalResult.from_stage(stage, restarts=restarts.counts)
 
 
-def finish_training(result: BiasRemovalResult, progress: bool = True, *, hooks=(), evaluations=Evaluations) -> None:
+def finish_training(result: BiasRemovalResult, progress: bool = True, *, hooks: Sequence[BehaviourHook] = (),
+                    evaluations: Callable[[Learners], Evaluations] = Evaluations) -> None:
     """The method's work after :func:`first_stage`, in place: :func:`retrain_failures` (the probe,
     the bias removal, the self-check, and the retraining by :func:`first_stage` of the learners that
     fail it, with ``hooks`` and ``evaluations``). Each learner's outcome is its own: the learners
@@ -446,7 +457,8 @@ def finish_training(result: BiasRemovalResult, progress: bool = True, *, hooks=(
                                                         evaluations=evaluations), progress)
 
 
-def retrain_failures(result, train_again, progress: bool = True) -> None:
+def retrain_failures(result: BiasRemovalResult, train_again: Callable[[Sequence[int]], TrainingResult],
+                     progress: bool = True) -> None:
     """Bias removal, then up to ``config.retrain_attempts`` rounds in which every learner that fails
     :func:`self_check` is trained again from a fresh seed (``train_again(seeds)`` returns a
     TrainingResult for those seeds) and replaces its failed network, in place."""

@@ -38,6 +38,7 @@ import math
 import warnings
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..paper.systems import CompiledForm, ControlledMap
 from ..paper.validation import check_finite
@@ -289,7 +290,7 @@ def _true_fixed_points(name: str, starts: int, seed: int) -> np.ndarray:
     return distinct[order]
 
 
-def multipliers(name: str, point) -> np.ndarray:
+def multipliers(name: str, point: ArrayLike) -> np.ndarray:
     """Ground truth for checking: the eigenvalues of ``dF/dx`` at ``point`` (central finite
     differences on dysts' equations), ordered by decreasing modulus."""
     values = np.linalg.eigvals(DystsMap(name, input_gain=0.0).jacobian(np.asarray(point, dtype=float)))
@@ -297,7 +298,7 @@ def multipliers(name: str, point) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ the chapter's row
-def nonsmooth(name: str, point) -> bool:
+def nonsmooth(name: str, point: ArrayLike) -> bool:
     """Whether dysts' map is not differentiable at ``point``: its finite-difference Jacobians with
     steps 1e-5 and 1e-7 differ by more than 1e-3 (relative), as across a kink, a floor or a modulo."""
     plant = DystsMap(name, input_gain=0.0)
@@ -308,7 +309,8 @@ def nonsmooth(name: str, point) -> bool:
                     and np.abs(wide - narrow).max() <= 1e-3 * max(1.0, np.abs(wide).max()))
 
 
-def best_dfc_gain(A, B, rng: np.random.Generator, tries: int = 8):
+def best_dfc_gain(A: np.ndarray, B: np.ndarray, rng: np.random.Generator,
+                  tries: int = 8) -> tuple[np.ndarray | None, float]:
     """The delayed-feedback gain of least spectral radius of the linearised loop found by Nelder–Mead
     from ``tries`` random gains (the model is needed for it), and that radius."""
     from scipy.optimize import minimize

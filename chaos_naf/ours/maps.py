@@ -10,6 +10,7 @@ calls only ``step``; fixed points and Jacobians are ground truth for checking.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..paper.systems import CompiledForm, ControlledMap
 from ..paper.validation import check_finite
@@ -130,7 +131,7 @@ class Rescaled(ControlledMap):
     Choosing the units needs no model, only the estimate from uncontrolled data.
     """
 
-    def __init__(self, plant: ControlledMap, center, scale: float):
+    def __init__(self, plant: ControlledMap, center: ArrayLike, scale: float):
         center = np.asarray(center, dtype=float).reshape(-1)
         if center.shape != (plant.state_dim,) or not np.all(np.isfinite(center)):
             raise ValueError(f"center must be {plant.state_dim} finite number(s); got {center.tolist()}")
@@ -141,11 +142,11 @@ class Rescaled(ControlledMap):
         self.state_dim, self.input_dim = plant.state_dim, plant.input_dim
         self.name = f"{plant.name}-rescaled"
 
-    def to_plant(self, z) -> np.ndarray:
+    def to_plant(self, z: ArrayLike) -> np.ndarray:
         """States ``x = center + scale z`` in the plant's own units."""
         return self.center + self.scale * np.asarray(z, dtype=float)
 
-    def from_plant(self, x) -> np.ndarray:
+    def from_plant(self, x: ArrayLike) -> np.ndarray:
         """States ``z = (x - center) / scale`` in the rescaled units."""
         return (np.asarray(x, dtype=float) - self.center) / self.scale
 

@@ -12,7 +12,7 @@ runs ``config.method``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from ..paper import algorithm
 from ..paper.algorithm import Evaluations, TrainingResult, torch_threads_for
@@ -20,6 +20,11 @@ from ..paper.config import AlgorithmConfig, ConfigError, checked_init
 from ..paper.task import Task, make_task
 from ..paper.validation import check_integer, check_number, check_seeds
 from .bias_removal import BiasRemovalResult, finish_training, first_stage
+
+if TYPE_CHECKING:
+    import torch
+
+    from ..paper.algorithm import BehaviourHook, Learners
 
 __all__ = ["Config", "Method", "METHODS", "METHOD_SETTINGS", "train"]
 
@@ -110,7 +115,7 @@ class Config(AlgorithmConfig):
         return problems
 
     @classmethod
-    def for_method(cls, method: str = "paper", **overrides) -> "Config":
+    def for_method(cls, method: str = "paper", **overrides: Any) -> "Config":
         """The configuration of a method of :data:`METHODS`: its settings, then ``overrides``.
         ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets clipped to <= 0 for
         20 behaviours, settings that capture reliably (the chapter on the learned controller, and its
@@ -137,8 +142,9 @@ class Method:
     result_type: type
     finish: Callable[..., None] | None = None
 
-    def run(self, config, seeds, *, task: Task | None = None, progress: bool = True, initial_params=None, hooks=(),
-            evaluations=Evaluations) -> TrainingResult:
+    def run(self, config: AlgorithmConfig, seeds: Sequence[int], *, task: Task | None = None, progress: bool = True,
+            initial_params: Sequence[torch.Tensor] | None = None, hooks: Sequence[BehaviourHook] = (),
+            evaluations: Callable[[Learners], Evaluations] = Evaluations) -> TrainingResult:
         """The method: ``stage``, then ``finish``."""
         with torch_threads_for(config):
             task = task if task is not None else make_task(config)
@@ -166,8 +172,9 @@ METHODS: dict[str, Method] = {
 METHOD_SETTINGS = {name: dict(method.settings) for name, method in METHODS.items()}
 
 
-def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task=None, progress: bool = True,
-          initial_params=None, hooks=(), evaluations=None) -> TrainingResult:
+def train(config: Config | None = None, seeds: Sequence[int] = (0,), *, task: Task | None = None, progress: bool = True,
+          initial_params: Sequence[torch.Tensor] | None = None, hooks: Sequence[BehaviourHook] = (),
+          evaluations: Callable[[Learners], Evaluations] | None = None) -> TrainingResult:
     """Train ``len(seeds)`` learners with the method ``config.method`` (see :data:`METHODS`).
 
     ``task`` (:func:`~chaos_naf.paper.task.make_task`) replaces the config's Gumowski–Mira task;

@@ -36,9 +36,10 @@ Jacobian) is ground truth for checking; the method never reads it.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 import torch
 
 from ..paper.algorithm import LearnerStreams, TrainingResult, greedy_metrics, value_extremes
@@ -47,6 +48,14 @@ from ..paper.region import CycleRegion, cluster_states, true_orbit
 from ..paper.systems import ControlledMap
 from ..paper.task import Task
 from .bias_removal import RETRAIN_SEED_STRIDE, SELF_CHECK_MAX_INPUT
+
+if TYPE_CHECKING:
+    from ..paper.algorithm import BehaviourHook
+    from ..paper.env import ControlledMapEnv
+    from ..paper.evaluation import EnsembleAct
+    from ..paper.network import NAFEnsemble
+    from ..paper.region import BoxRegion
+    from .methods import Config
 
 __all__ = ["OrbitEstimate", "collect_near_returns", "estimate_orbit", "true_orbit", "orbit_multipliers",
            "CycleRegion", "CycleReward", "make_cycle_task", "CycleProbe", "cycle_bias", "cycle_act",
@@ -95,8 +104,9 @@ class OrbitEstimate(NamedTuple):
     n_observed: int            #: uncontrolled state updates observed
 
 
-def collect_near_returns(system: ControlledMap, period: int, *, n_initial: int, n_steps: int, eps: float, p=1,
-                         rng: np.random.Generator, init_low, init_high) -> tuple[np.ndarray, np.ndarray]:
+def collect_near_returns(system: ControlledMap, period: int, *, n_initial: int, n_steps: int, eps: float,
+                         p: float = 1, rng: np.random.Generator, init_low: ArrayLike,
+                         init_high: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (2) for F^p: uncontrolled states with ``||x_{k+p} - x_k||_p < eps`` and
     ``||x_{k+d} - x_k||_p >= eps`` for every proper divisor d of the period. Returns the kept states
     and their successors ``x_{k+1}`` (both (L, n)), read from the same uncontrolled runs."""
@@ -129,7 +139,7 @@ def collect_near_returns(system: ControlledMap, period: int, *, n_initial: int, 
 
 
 def estimate_orbit(system: ControlledMap, period: int, *, n_initial: int = 500, n_steps: int = 500,
-                   eps: float = 0.02, p=1, seed: int = 0, init_low, init_high,
+                   eps: float = 0.02, p: float = 1, seed: int = 0, init_low: ArrayLike, init_high: ArrayLike,
                    link_distance: float) -> OrbitEstimate:
     """Sec. II for a period-p orbit, from uncontrolled data only (see the module's text).
 
@@ -166,7 +176,7 @@ def estimate_orbit(system: ControlledMap, period: int, *, n_initial: int = 500, 
                      f"(successors {successors.tolist()}): the data find no period-{period} orbit")
 
 
-def orbit_multipliers(system: ControlledMap, orbit) -> np.ndarray:
+def orbit_multipliers(system: ControlledMap, orbit: ArrayLike) -> np.ndarray:
     """Ground truth: the eigenvalues of D(F^p) along ``orbit`` (p, n), the orbit's multipliers."""
     J = np.eye(system.state_dim)
     for x in np.asarray(orbit, dtype=float):
@@ -185,7 +195,7 @@ class CycleReward:
     M2: np.ndarray
     q: float
 
-    def __call__(self, s, u, s_next, next_inside) -> np.ndarray:
+    def __call__(self, s: ArrayLike, u: ArrayLike, s_next: ArrayLike, next_inside: ArrayLike) -> np.ndarray:
         region = self.region
         s, s_next, u = (np.asarray(a, dtype=float) for a in (s, s_next, u))
         n = region.dim
@@ -199,7 +209,7 @@ class CycleReward:
         return np.where(next_inside, quadratic, -self.q)
 
 
-def make_cycle_task(system: ControlledMap, config, period: int) -> Task:
+def make_cycle_task(system: ControlledMap, config: Config, period: int) -> Task:
     """The task of Algorithm 1 on a period-p orbit: the plant in its own units, D the union of boxes
     of half-width ``config.region_half_width`` around the orbit estimated from uncontrolled data
     (``config``'s amount of data, eps and norm; the clusters linked within that half-width), and
@@ -214,7 +224,7 @@ def make_cycle_task(system: ControlledMap, config, period: int) -> Task:
 
 
 # --------------------------------------------------------------------------- bias removal, cycle
-def cycle_act(network, region: CycleRegion, bias: np.ndarray, precision: str = "float64"):
+def cycle_act(network: NAFEnsemble, region: CycleRegion, bias: np.ndarray, precision: str = "float64") -> EnsembleAct:
     """The policy ``mu(obs) - b_i`` of E learners, ``b_i`` the offset of the orbit point the
     observation refers to: ``bias`` (E, p, m), or (E, J, p, m) for J probes of each learner (the
     blocks of a :class:`GreedyPolicy` over E·J starts, one per probe)."""
@@ -271,7 +281,7 @@ def _settle(task, network, bias, starts, steps, tolerance, precision):
     return cycle, applied, settled
 
 
-def cycle_bias(task, network, config) -> CycleProbe:
+def cycle_bias(task: Task, network: NAFEnsemble, config: Config) -> CycleProbe:
     """Bias removal on the cycle, for E learners (see the module's text): Newton's method on the
     settled inputs ``V(b)`` (p·m numbers) as a function of the offsets ``b``, with the Jacobian
     from p·m probes whose offsets differ by ``NEWTON_SPACINGS[stage]`` in one entry; the policy is
@@ -333,7 +343,8 @@ def cycle_bias(task, network, config) -> CycleProbe:
     return CycleProbe(bias, cycle, inputs, sensitivity, found)
 
 
-def cycle_self_check(task, network, bias, sensitivity, config, streams) -> tuple[np.ndarray, np.ndarray]:
+def cycle_self_check(task: Task, network: NAFEnsemble, bias: np.ndarray, sensitivity: np.ndarray, config: Config,
+                     streams: Sequence[LearnerStreams]) -> tuple[np.ndarray, np.ndarray]:
     """Truth-free check per learner: in ``config.self_check_runs`` greedy runs of the bias-removed
     controller from random starts (the learners' ``check`` streams), does every run settle on a
     p-cycle in D with ``|u| < SELF_CHECK_MAX_INPUT`` and a certified distance to the orbit,
@@ -372,7 +383,7 @@ class CycleResult(TrainingResult):
     first_attempt_policy_capture: np.ndarray | None = None  #: mu(obs) itself, after the first training
 
     @classmethod
-    def from_stage(cls, stage: TrainingResult, **values) -> "CycleResult":
+    def from_stage(cls, stage: TrainingResult, **values: Any) -> "CycleResult":
         base = {f.name: getattr(stage, f.name) for f in fields(TrainingResult)}
         base["final"] = dict(stage.final)
         return cls(**{**base, **values})
@@ -391,7 +402,7 @@ class CycleResult(TrainingResult):
             record["certified_distance"] = float(self.certified_distance[i])
         return record
 
-    def act(self):
+    def act(self) -> EnsembleAct:
         """The learners' controllers as one policy on observations (E, B, obs_dim)."""
         return cycle_act(self.network, self.task.region, self.bias, self.controller_precision)
 
@@ -427,7 +438,8 @@ def _first_stage(config, seeds, task, progress, hooks=()) -> CycleResult:
     return result
 
 
-def train_cycle(config, seeds, task, *, progress: bool = False, hooks=()) -> CycleResult:
+def train_cycle(config: Config, seeds: Sequence[int], task: Task, *, progress: bool = False,
+                hooks: Sequence[BehaviourHook] = ()) -> CycleResult:
     """Algorithm 1 on the cycle of ``task`` (:func:`make_cycle_task`); for ``bias-removal`` also
     the cycle's bias removal, its self-check and up to ``config.retrain_attempts`` retrainings
     from fresh seeds of the learners that fail it. ``hooks`` see every behaviour of every stage
@@ -479,7 +491,7 @@ ORBIT_SETTINGS = {("logistic", 2): dict(region_half_width=0.02, ou_sigma=0.2),
                   ("gumowski-mira", 2): dict(behaviours=8, steps_per_behaviour=1500, update_interval=15)}
 
 
-def default_config(system_name: str, period: int = 1, method: str = "paper", **overrides):
+def default_config(system_name: str, period: int = 1, method: str = "paper", **overrides: Any) -> Config:
     """The :class:`~chaos_naf.ours.methods.Config` of a run of ``method`` on the period-``period``
     orbit of map ``system_name``, in the plant's own units: the map's book settings
     (:func:`chaos_naf.ours.systems_registry.default_config`; chapter 8's for Hénon and the logistic
@@ -492,7 +504,7 @@ def default_config(system_name: str, period: int = 1, method: str = "paper", **o
     return systems_registry.default_config(spec.name, method, **{**extra, **overrides})
 
 
-def estimate_of(system_name: str, period: int, **overrides) -> OrbitEstimate:
+def estimate_of(system_name: str, period: int, **overrides: Any) -> OrbitEstimate:
     """Sec. II for the period-``period`` orbit of map ``system_name`` with the book's settings for it
     (:func:`default_config`, ``overrides`` changing single fields), in the plant's own units, as
     :func:`make_cycle_task` does it. Raises ValueError where the data hold no such orbit."""
@@ -506,7 +518,7 @@ def estimate_of(system_name: str, period: int, **overrides) -> OrbitEstimate:
 
 
 def train_orbit(system_name: str, period: int = 1, method: str = "paper", seeds: Sequence[int] = (0,), *,
-                config=None, progress: bool = False, **overrides) -> TrainingResult:
+                config: Config | None = None, progress: bool = False, **overrides: Any) -> TrainingResult:
     """Train ``len(seeds)`` learners of ``method`` ("paper" or "bias-removal") on the period-p orbit
     of map ``system_name`` with the book's settings for it (:func:`default_config`; ``config``
     replaces them, ``overrides`` change single fields).
@@ -537,7 +549,8 @@ def train_orbit(system_name: str, period: int = 1, method: str = "paper", seeds:
 _ORBIT_TASKS: dict = {}
 
 
-def make_orbit_env(system: str, period: int, config=None, task: Task | None = None, **kwargs):
+def make_orbit_env(system: str, period: int, config: Config | None = None, task: Task | None = None,
+                   **kwargs: Any) -> ControlledMapEnv:
     """The gymnasium environment of the period-``period`` orbit of map ``system`` (the entry point
     of its registered id, ``chaos_naf/Henon-P2-v0`` and the others of
     :data:`~chaos_naf.ours.systems_registry.ORBIT_ENVS`): the task :func:`make_cycle_task` builds
@@ -558,8 +571,8 @@ def make_orbit_env(system: str, period: int, config=None, task: Task | None = No
     return ControlledMapEnv(config, task, **kwargs)
 
 
-def orbit_metrics(system: ControlledMap, act, region: CycleRegion, n_learners: int, starts: np.ndarray, steps: int,
-                  orbit: np.ndarray) -> dict:
+def orbit_metrics(system: ControlledMap, act: EnsembleAct, region: CycleRegion, n_learners: int, starts: np.ndarray,
+                  steps: int, orbit: np.ndarray) -> dict:
     """Greedy closed loops of E learners' policy ``act`` (an :class:`EnsembleAct` on observations)
     from ``starts`` (E, B, n) for ``steps`` steps, then p more: per start (E, B) whether the state is
     in D, the largest distance of the last p states to the nearest point of ``orbit`` (ground truth),
@@ -578,7 +591,8 @@ def orbit_metrics(system: ControlledMap, act, region: CycleRegion, n_learners: i
 
 
 # ------------------------------------------------------------------------------------ baselines
-def periodic_lqr_gains(As, Bs, Q=None, R=None, sweeps: int = 500) -> np.ndarray:
+def periodic_lqr_gains(As: ArrayLike, Bs: ArrayLike, Q: ArrayLike | None = None, R: ArrayLike | None = None,
+                       sweeps: int = 500) -> np.ndarray:
     """The periodic LQR gains ``K_i`` (p, m, n) of the periodic linear system
     ``e_{i+1} = A_i e_i + B_i u_i`` (the linearisation along an orbit), ``u_i = -K_i e_i``: the
     backward Riccati recursion around the cycle, repeated until it is periodic."""
@@ -604,15 +618,15 @@ class PeriodicOGY:
 
     stateful = False
 
-    def __init__(self, K, orbit, radius: float, u_max: float = 2.0):
+    def __init__(self, K: ArrayLike, orbit: ArrayLike, radius: float, u_max: float = 2.0):
         self.K, self.orbit = np.asarray(K, float), np.asarray(orbit, float)
         self.period, self.input_dim, self.state_dim = self.K.shape
         self.radius, self.u_max = float(radius), float(u_max)
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         """Nothing to forget: the input depends on the current state only."""
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: ArrayLike) -> np.ndarray:
         x = np.asarray(x, float)
         e = x[:, None, :] - self.orbit
         with np.errstate(invalid="ignore"):
@@ -627,7 +641,7 @@ class PeriodicOGY:
         return u
 
 
-def ogy_on_orbit(system: ControlledMap, orbit, radius: float, u_max: float = 2.0) -> PeriodicOGY:
+def ogy_on_orbit(system: ControlledMap, orbit: ArrayLike, radius: float, u_max: float = 2.0) -> PeriodicOGY:
     """The OGY baseline on a period-p orbit: the map linearised at every true orbit point
     (:func:`chaos_naf.ours.baselines.linearize`; the model is the baseline's, never the learner's),
     the periodic LQR gains of that linearisation, which stabilise the linearised F^p."""
@@ -645,17 +659,17 @@ class PeriodDelayedFeedback:
 
     stateful = True
 
-    def __init__(self, K, period: int, region=None, u_max: float = 2.0):
+    def __init__(self, K: ArrayLike, period: int, region: BoxRegion | CycleRegion | None = None, u_max: float = 2.0):
         self.K = np.atleast_2d(np.asarray(K, float))
         self.input_dim, self.state_dim = self.K.shape
         self.period, self.region, self.u_max = _check_period(period), region, float(u_max)
         self._past: list | None = None
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         x0 = np.asarray(x0, float)
         self._past = [x0.copy() for _ in range(self.period)]
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: ArrayLike) -> np.ndarray:
         x = np.asarray(x, float)
         past = self._past if self._past is not None else [x.copy() for _ in range(self.period)]
         with np.errstate(invalid="ignore", over="ignore"):
@@ -667,7 +681,7 @@ class PeriodDelayedFeedback:
         return u
 
 
-def dfc_radius(system: ControlledMap, orbit, K) -> float:
+def dfc_radius(system: ControlledMap, orbit: ArrayLike, K: ArrayLike) -> float:
     """The spectral radius of the delayed-feedback loop linearised along ``orbit`` over one period
     (the state ``[e_k, e_{k-1}, ..., e_{k-p}]``, ground truth for choosing the gain)."""
     from .baselines import linearize
@@ -687,7 +701,7 @@ def dfc_radius(system: ControlledMap, orbit, K) -> float:
     return float(np.abs(np.linalg.eigvals(monodromy)).max())
 
 
-def dfc_gain(system: ControlledMap, orbit, gains: np.ndarray) -> tuple[np.ndarray, float]:
+def dfc_gain(system: ControlledMap, orbit: ArrayLike, gains: np.ndarray) -> tuple[np.ndarray, float]:
     """The gain among ``gains`` (G, m, n) with the smallest :func:`dfc_radius` along the true orbit,
     and that radius (below 1: the linearised delayed loop is stable)."""
     radii = [dfc_radius(system, orbit, K) for K in gains]

@@ -35,11 +35,19 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from ..paper.config import AlgorithmConfig
+
+if TYPE_CHECKING:
+    from ..paper.env import ControlledMapEnv
+    from ..paper.region import RegionEstimate
+    from ..paper.systems import ControlledMap
+    from ..paper.task import Task
+    from .maps import Rescaled
+    from .methods import Config
 
 __all__ = ["SystemSpec", "SYSTEMS", "UNITS", "DYSTS_PREFIX", "MAX_KEPT_STATES", "ORBIT_ENVS", "resolve", "default_config",
            "build_task", "rescaled_task_parts", "estimate_region", "system_from_record", "spec_for_record",
@@ -69,12 +77,12 @@ class SystemSpec:
     chapter: str = ""
     description: str = ""
 
-    def plant_class(self):
+    def plant_class(self) -> type[ControlledMap]:
         import importlib
 
         return getattr(importlib.import_module(self.module), self.class_name)
 
-    def build(self, config: AlgorithmConfig | None = None):
+    def build(self, config: AlgorithmConfig | None = None) -> ControlledMap:
         """The plant with the book's parameters (Gumowski–Mira: ``config.b`` and ``config.eta``; a
         ``dysts:NAME`` map: its dysts parameters and the input gain of a new map)."""
         cls = self.plant_class()
@@ -181,7 +189,7 @@ def episode_steps(name: str) -> int:
     return resolve(name).steps_per_behaviour
 
 
-def default_config(name: str, method: str = "paper", **overrides):
+def default_config(name: str, method: str = "paper", **overrides: Any) -> Config:
     """The :class:`~chaos_naf.ours.methods.Config` of a run of ``method`` on map ``name``, in the
     plant's own units: the method's settings, then the map's (the book's), then ``overrides``."""
     from .methods import Config
@@ -190,7 +198,7 @@ def default_config(name: str, method: str = "paper", **overrides):
     return Config.for_method(method, **{**spec.settings, **spec.method_settings.get(method, {}), **overrides})
 
 
-def build_task(name: str, config, units: str | None = None):
+def build_task(name: str, config: AlgorithmConfig, units: str | None = None) -> tuple[AlgorithmConfig, Task]:
     """The plant ``name`` and the task a learner of ``config`` (plant units) trains on.
 
     Returns ``(learner_config, task)``: with units ``own`` the config itself and
@@ -213,7 +221,7 @@ def build_task(name: str, config, units: str | None = None):
 MAX_KEPT_STATES = 20000
 
 
-def estimate_region(plant, config):
+def estimate_region(plant: ControlledMap, config: AlgorithmConfig) -> RegionEstimate:
     """Sec. II's estimate of ``plant``'s fixed points with ``config``'s settings
     (:func:`~chaos_naf.paper.region.estimate_fixed_points`). Raises ValueError where no state
     satisfies Eq. (2), or more than :data:`MAX_KEPT_STATES` do (``eps`` too large for the map)."""
@@ -224,7 +232,8 @@ def estimate_region(plant, config):
                                  init_high=config.init_high, max_kept=MAX_KEPT_STATES)
 
 
-def rescaled_task_parts(plant, config, estimate=None):
+def rescaled_task_parts(plant: ControlledMap, config: AlgorithmConfig,
+                        estimate: RegionEstimate | None = None) -> tuple[AlgorithmConfig, Rescaled, RegionEstimate]:
     """What a learner of ``config`` (plant units) sees of ``plant`` in units of D: ``(learner_config,
     rescaled plant, Sec. II's estimate)``; ``estimate`` (:func:`estimate_region`'s) is computed where
     not given. Raises ValueError where Sec. II finds no fixed point (:func:`estimate_region`)."""
@@ -247,7 +256,7 @@ def spec_for_record(record: Mapping) -> tuple[SystemSpec, str]:
     return resolve(name), "own"
 
 
-def system_from_record(record: Mapping):
+def system_from_record(record: Mapping) -> ControlledMap:
     """Rebuild the plant a run trained on from its record ``{"name": ..., "parameters": {...}}``
     (``summary.json["system"]``, a controller file's ``metadata["system"]``)."""
     if not isinstance(record, Mapping):
@@ -283,7 +292,8 @@ def _task_for(name: str, config, units: str):
     return _TASKS[key]
 
 
-def make_env(system: str = "gumowski-mira", config=None, task=None, units: str | None = None, **kwargs):
+def make_env(system: str = "gumowski-mira", config: AlgorithmConfig | None = None, task: Task | None = None,
+             units: str | None = None, **kwargs: Any) -> ControlledMapEnv:
     """The gymnasium environment of map ``system`` (the entry point of its registered id).
 
     Without ``task`` the task is built as ``chaos-naf train --system`` builds it, from ``config``

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -27,6 +27,12 @@ from .noise import ou_paths
 from .region import BoxRegion
 from .task import Task, make_task
 from .validation import check_integer, resolve_device
+
+if TYPE_CHECKING:
+    from .compiled import CompiledLearners
+    from .evaluation import EnsembleAct
+    from .region import CycleRegion
+    from .systems import ControlledMap
 
 __all__ = ["LearnerStreams", "BatchedAdam", "flatten", "flat_views", "flat_width", "td_targets", "train", "TrainingResult", "HISTORY_KEYS", "Learners",
            "make_learners", "BehaviourEnd", "BehaviourHook", "Evaluations", "greedy_metrics", "value_extremes",
@@ -61,7 +67,8 @@ class BatchedAdam:
     ``exp_avg`` and ``exp_avg_sq`` are views of it in the weights' shapes), so that a step is a
     dozen operations on one array, not on every tensor: the same numbers, element by element."""
 
-    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8):
         self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
         first = self.params[0]
         self._flat_exp_avg = torch.zeros(first.shape[0], flat_width(self.params), dtype=first.dtype,
@@ -270,14 +277,16 @@ class Learners:
                              np.where(updated, losses, 0.0).sum(axis=0) / np.maximum(updated.sum(axis=0), 1), np.nan)
         return reward_sum, stored, mean_loss
 
-    def greedy_metrics(self, count: int, generators, with_paper_start: bool = False) -> dict:
+    def greedy_metrics(self, count: int, generators: Sequence[np.random.Generator],
+                       with_paper_start: bool = False) -> dict:
         """Greedy behaviours from ``count`` random starts per learner, plus value-function extremes."""
         metrics = greedy_metrics(self.config, self.task, self.network.act, generators, count, with_paper_start)
         metrics.update(value_extremes(self.network, self.task.region, self.config.eval_grid))
         return metrics
 
 
-def make_learners(config: AlgorithmConfig, task: Task, streams: Sequence[LearnerStreams]):
+def make_learners(config: AlgorithmConfig, task: Task,
+                  streams: Sequence[LearnerStreams]) -> Learners | CompiledLearners:
     """The learners of a training on the engine :func:`~chaos_naf.paper.compiled.resolve_engine`
     picks for ``config.engine`` and the task's plant (the line saying why, where it is not the
     one asked for, goes to the ``chaos_naf`` logger)."""
@@ -292,8 +301,8 @@ def make_learners(config: AlgorithmConfig, task: Task, streams: Sequence[Learner
     return CompiledLearners(config, task, streams) if engine == "compiled" else Learners(config, task, streams)
 
 
-def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: int,
-                   with_reference_start: bool = False) -> dict:
+def greedy_metrics(config: AlgorithmConfig, task: Task, act: EnsembleAct, generators: Sequence[np.random.Generator],
+                   count: int, with_reference_start: bool = False) -> dict:
     """The greedy closed loop ``u = act(phi(x))`` in D, 0 outside, of E learners (``act``: (E, B, n) →
     (E, B, m)) for K steps from ``count`` random starts each (drawn from ``generators``, one per
     learner), summarised by :func:`~chaos_naf.paper.evaluation.closed_loop_metrics`; with
@@ -318,7 +327,7 @@ def greedy_metrics(config: AlgorithmConfig, task: Task, act, generators, count: 
     return metrics
 
 
-def true_points_or_none(system, region):
+def true_points_or_none(system: ControlledMap, region: BoxRegion | CycleRegion) -> np.ndarray | None:
     """Ground truth for the metrics only: the points the loop should hold, the system's true fixed
     points, or a region's own (a periodic orbit's true points, ``region.true_points(system)``)."""
     if hasattr(region, "true_points"):
@@ -326,7 +335,7 @@ def true_points_or_none(system, region):
     return true_fixed_points_or_none(system)
 
 
-def value_extremes(network: NAFEnsemble, region, points: int) -> dict:
+def value_extremes(network: NAFEnsemble, region: BoxRegion | CycleRegion, points: int) -> dict:
     """The largest V and the largest eigenvalue of P over a ``points`` × ``points`` grid of D', per
     learner (a region of another kind gives its own grid of observations, ``observation_grid``)."""
     grid = region.observation_grid(points) if hasattr(region, "observation_grid") else grid_over_region(region, points)
@@ -403,7 +412,7 @@ class Evaluations:
         pass
 
 
-def behaviour_bar(behaviours, doing: str, n_learners: int, progress: bool = True) -> tqdm:
+def behaviour_bar(behaviours: Iterable[int], doing: str, n_learners: int, progress: bool = True) -> tqdm:
     """The progress bar over ``behaviours`` (an iterable of behaviour numbers) of ``n_learners``
     learners stepped together: it counts behaviours, and its label says so
     (``training 2 learner(s), behaviours: 3/8``, rate in behaviours per second). ``doing`` is what
@@ -413,7 +422,7 @@ def behaviour_bar(behaviours, doing: str, n_learners: int, progress: bool = True
 
 
 @contextmanager
-def torch_threads_for(config: AlgorithmConfig):
+def torch_threads_for(config: AlgorithmConfig) -> Iterator[None]:
     """Run torch on one CPU thread inside the block (the tensors are tiny: extra threads only
     contend, 10-40x slower on a loaded machine), and restore the previous count after it."""
     threads = torch.get_num_threads()

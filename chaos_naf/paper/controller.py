@@ -26,14 +26,18 @@ import math
 import os
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .files import to_jsonable, write_atomically
 from .network import numpy_policy
 from .region import BoxRegion, CycleRegion
 from .validation import check_number
+
+if TYPE_CHECKING:
+    from .algorithm import TrainingResult
 
 __all__ = ["Controller", "ControllerFileError", "FORMAT", "FORMAT_VERSION"]
 
@@ -141,7 +145,7 @@ class Controller:
         """The estimated orbit x_hat_1..x_hat_p, (p, n) (the fixed point's estimate for p = 1)."""
         return self.region.points.copy() if _is_cycle_region(self.region) else self.fixed_point[None, :]
 
-    def policy(self, s) -> np.ndarray:
+    def policy(self, s: ArrayLike) -> np.ndarray:
         """``mu(s) - bias`` for transformed states ``s`` of shape (..., n) → (..., m); no check of D."""
         h = np.asarray(s, dtype=np.float32 if self.precision == "float32" else np.float64)
         width = self.region.obs_dim
@@ -152,7 +156,7 @@ class Controller:
             return mu - self.bias[self.region.index_of(s)]
         return mu - self.bias
 
-    def inputs(self, x) -> np.ndarray:
+    def inputs(self, x: ArrayLike) -> np.ndarray:
         """Eq. (5) and Algorithm 1 line 26 for states ``x`` of shape (N, n): inputs of shape (N, m)."""
         x = np.asarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != self.state_dim:
@@ -162,10 +166,10 @@ class Controller:
         u[~inside] = 0.0
         return u
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         """Nothing to forget: the input depends on the current state only."""
 
-    def __call__(self, x) -> np.ndarray:
+    def __call__(self, x: ArrayLike) -> np.ndarray:
         """Inputs for states ``x`` of shape (N, n) in the map's own coordinates: shape (N,) when
         m == 1, else (N, m). A single state of shape (n,) gives a scalar (m == 1) or shape (m,)."""
         x = np.asarray(x, dtype=float)
@@ -182,7 +186,7 @@ class Controller:
 
     # ---------------------------------------------------------------------------------- training
     @classmethod
-    def from_training(cls, result, i: int) -> "Controller":
+    def from_training(cls, result: TrainingResult, i: int) -> "Controller":
         """Learner ``i`` of a :class:`~chaos_naf.trainer.TrainingResult` as a controller."""
         from .. import __version__
 
@@ -218,7 +222,7 @@ class Controller:
                    precision=result.controller_precision)
 
     # -------------------------------------------------------------------------------------- file
-    def save(self, path) -> Path:
+    def save(self, path: str | os.PathLike) -> Path:
         """Write the controller to ``path`` atomically (a temporary file in the same folder, then
         ``os.replace``): a reader never sees a half-written file. Returns the path."""
         import torch
@@ -241,7 +245,7 @@ class Controller:
         return path
 
     @classmethod
-    def load(cls, path) -> "Controller":
+    def load(cls, path: str | os.PathLike) -> "Controller":
         """Read a file written by :meth:`save`. Raises :class:`ControllerFileError` for a missing,
         corrupt or truncated file, a file of another format or version, or wrong tensors."""
         import torch

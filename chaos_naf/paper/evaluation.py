@@ -12,11 +12,12 @@ A controller is anything that follows :class:`ControlLaw`: it maps the plant's s
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .region import BoxRegion
 from .reward import QuadraticReward
@@ -112,7 +113,7 @@ class GreedyPolicy:
         self.state_dim, self.input_dim = region.dim, int(input_dim)
         self.obs_dim = region.obs_dim   # what phi gives the policy (the state, for the box D)
 
-    def reset(self, x0) -> None:
+    def reset(self, x0: ArrayLike) -> None:
         pass
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -181,8 +182,9 @@ class ClosedLoop(Mapping):
         return tuple(f.name for f in fields(cls))
 
 
-def closed_loop(system: ControlledMap, controller: ControlLaw, starts, steps: int, *,
-                region: BoxRegion | None = None, reward: QuadraticReward | None = None, target=None,
+def closed_loop(system: ControlledMap, controller: ControlLaw, starts: ArrayLike, steps: int, *,
+                region: BoxRegion | None = None, reward: QuadraticReward | None = None,
+                target: ArrayLike | None = None,
                 tolerance: float = 1e-3, settle_window: int | None = None, settle_tol: float = 1e-7,
                 record: bool = False) -> ClosedLoop:
     """The closed loop ``x_{k+1} = F(x_k, u_k)``, ``u_k = controller(x_k)``, for ``steps`` steps from
@@ -357,13 +359,13 @@ def _target_loop(system, controller, x, steps, target, tolerance, settle_window,
                       trajectory=trajectory, inputs=inputs)
 
 
-def as_input_columns(u, count: int, m: int) -> np.ndarray:
+def as_input_columns(u: ArrayLike, count: int, m: int) -> np.ndarray:
     """Inputs ``u`` for ``count`` states as (count, m): an answer (count,) for m = 1 becomes a column."""
     u = np.asarray(u, dtype=float)
     return u[:, None] if u.shape == (count,) and m == 1 else u
 
 
-def simulate(controller: ControlLaw, system: ControlledMap, x0, steps: int):
+def simulate(controller: ControlLaw, system: ControlledMap, x0: ArrayLike, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The recorded closed loop of :func:`closed_loop`: ``x0`` of shape (n,) gives
     ``(trajectory (steps+1, n), inputs (steps, m))``; starts (B, n) give
     ``(trajectory (steps+1, B, n), inputs (steps, B, m))``."""
@@ -384,7 +386,8 @@ def simulate(controller: ControlLaw, system: ControlledMap, x0, steps: int):
     return trajectory, inputs
 
 
-def random_starts(system: ControlledMap, generators, count: int, low, high, burn_in: int) -> np.ndarray:
+def random_starts(system: ControlledMap, generators: Sequence[np.random.Generator], count: int, low: ArrayLike,
+                  high: ArrayLike, burn_in: int) -> np.ndarray:
     """``count`` starts per generator on the attractor, shape (E, count, n): uniform in the box
     ``[low, high]``, then ``burn_in`` uncontrolled steps (the plant simply runs; no model is used)."""
     x = np.stack([g.uniform(low, high, size=(count, system.state_dim)) for g in generators])

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .systems import ControlledMap, GumowskiMira
 
@@ -35,7 +36,7 @@ class BoxRegion:
     high: tuple
 
     @classmethod
-    def around(cls, center, half_width) -> "BoxRegion":
+    def around(cls, center: ArrayLike, half_width: ArrayLike) -> "BoxRegion":
         """``D = {x : ||x - center||_inf <= half_width}`` (Fig. 1: half-width 1)."""
         center = np.asarray(center, dtype=float).ravel()
         half = np.broadcast_to(np.asarray(half_width, dtype=float), center.shape)
@@ -66,7 +67,7 @@ class BoxRegion:
         object.__setattr__(self, "_high", np.asarray(self.high, dtype=float))
         object.__setattr__(self, "_half", (self._high - self._low) / 2.0)
 
-    def contains(self, x) -> np.ndarray:
+    def contains(self, x: ArrayLike) -> np.ndarray:
         """Boolean mask of shape (...,) for states ``x`` of shape (..., n). Non-finite states are outside."""
         # Compare with low and high themselves: |x - mid| <= half rounds the boundary of D (which
         # belongs to D) outside for about a third of boxes. NaN compares False, so it is outside.
@@ -79,7 +80,7 @@ class BoxRegion:
             inside &= (column >= low[i]) & (column <= high[i])
         return inside
 
-    def phi(self, x):
+    def phi(self, x: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Eq. (5): ``(s, inside)`` with ``s = x - x_hat_f`` (zeros where ``x`` is outside D)."""
         x = np.asarray(x, dtype=float)
         inside = self.contains(x)
@@ -107,7 +108,7 @@ class CycleRegion:
     :meth:`phi` gives ``(obs, inside)``: ``obs = ((x - x_hat_i) / h, e_i)`` for the point i nearest
     in units of D (``e_i`` the one-hot code of i, absent for p = 1), zeros outside D."""
 
-    def __init__(self, points, half_width):
+    def __init__(self, points: ArrayLike, half_width: ArrayLike):
         points = np.atleast_2d(np.asarray(points, dtype=float))
         half = np.broadcast_to(np.asarray(half_width, dtype=float), (points.shape[1],)).copy()
         if not np.all(np.isfinite(points)) or not np.all(np.isfinite(half)) or np.any(half <= 0):
@@ -132,7 +133,7 @@ class CycleRegion:
     def __repr__(self) -> str:
         return f"CycleRegion(points={self.points.tolist()}, half_width={self.half.tolist()})"
 
-    def scaled(self, x):
+    def scaled(self, x: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """``(index, d)``: the nearest point i of states ``x`` (..., n) in units of D and the
         deviation ``d = (x - x_hat_i) / h`` (..., n)."""
         x = np.asarray(x, dtype=float)
@@ -143,13 +144,13 @@ class CycleRegion:
         index = size.argmin(axis=-1)
         return index, np.take_along_axis(d, index[..., None, None], axis=-2)[..., 0, :]
 
-    def contains(self, x) -> np.ndarray:
+    def contains(self, x: ArrayLike) -> np.ndarray:
         """Boolean mask (...,): the state lies in one of the boxes (non-finite states are outside)."""
         _, d = self.scaled(x)
         with np.errstate(invalid="ignore"):
             return np.all(np.abs(d) <= 1.0, axis=-1)
 
-    def phi(self, x):
+    def phi(self, x: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """The observation ``(obs (..., obs_dim), inside (...,))`` (zeros where outside D)."""
         index, d = self.scaled(x)
         with np.errstate(invalid="ignore"):
@@ -158,25 +159,25 @@ class CycleRegion:
         obs[~inside] = 0.0
         return obs, inside
 
-    def index_of(self, obs) -> np.ndarray:
+    def index_of(self, obs: ArrayLike) -> np.ndarray:
         """The orbit point an observation (..., obs_dim) refers to (0 for p = 1)."""
         obs = np.asarray(obs)
         if self.period == 1:
             return np.zeros(obs.shape[:-1], dtype=int)
         return obs[..., self.dim:].argmax(axis=-1)
 
-    def observation(self, index, d) -> np.ndarray:
+    def observation(self, index: ArrayLike, d: ArrayLike) -> np.ndarray:
         """The observation of deviation ``d`` (..., n, units of D) at orbit point ``index`` (...)."""
         d = np.asarray(d, dtype=float)
         if self.period == 1:
             return d.copy()
         return np.concatenate([d, self._eye[np.asarray(index)]], axis=-1)
 
-    def distance_to_estimate(self, x) -> np.ndarray:
+    def distance_to_estimate(self, x: ArrayLike) -> np.ndarray:
         """The Euclidean distance (...,) of states (..., n) to the nearest ``x_hat_i``."""
         return np.linalg.norm(np.asarray(x, float)[..., None, :] - self.points, axis=-1).min(axis=-1)
 
-    def true_points(self, system) -> np.ndarray | None:
+    def true_points(self, system: ControlledMap) -> np.ndarray | None:
         """Ground truth for the metrics only: the true orbit near the estimate (:func:`true_orbit`)."""
         if not hasattr(system, "jacobian"):
             return None
@@ -215,7 +216,7 @@ class CycleRegion:
         return region
 
 
-def true_orbit(system: ControlledMap, guess, steps: int = 50) -> np.ndarray:
+def true_orbit(system: ControlledMap, guess: ArrayLike, steps: int = 50) -> np.ndarray:
     """Ground truth for checking only: Newton's method on ``F^p(x) - x = 0`` with the map's
     Jacobian (``system.jacobian``) from ``guess`` (p, n), its first point. Returns the orbit's
     points (p, n) in the map's order, starting from the one nearest to ``guess[0]``."""
@@ -253,14 +254,14 @@ class RegionEstimate(NamedTuple):
         """The estimate of the most populous cluster (Eq. 3)."""
         return self.cluster_means[0]
 
-    def nearest_cluster(self, guess) -> np.ndarray:
+    def nearest_cluster(self, guess: ArrayLike) -> np.ndarray:
         """The cluster mean closest to ``guess``, for a caller who knows which fixed point it wants."""
         d = np.linalg.norm(self.cluster_means - np.asarray(guess, dtype=float), axis=1)
         return self.cluster_means[int(np.argmin(d))]
 
 
 def collect_near_fixed_states(system: ControlledMap, *, n_initial: int, n_steps: int, eps: float,
-                              p=1, rng: np.random.Generator, init_low, init_high,
+                              p: float = 1, rng: np.random.Generator, init_low: ArrayLike, init_high: ArrayLike,
                               chunk: int = 16384) -> np.ndarray:
     """Observe uncontrolled behaviours and keep states with ``||x_{k+1} - x_k||_p < eps`` (Eq. 2).
 
@@ -312,7 +313,7 @@ def _collect_fast(system: GumowskiMira, block: np.ndarray, n_steps: int, eps: fl
     return kept
 
 
-def cluster_states(samples: np.ndarray, link_distance: float):
+def cluster_states(samples: np.ndarray, link_distance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Single-linkage clusters of the kept states: states closer than ``link_distance`` (chained)
     share a cluster (Sec. II: "we calculate clusters of the sampled data corresponding to the
     fixed points"). Returns ``(labels, means, sizes)`` ordered by decreasing size."""
@@ -334,8 +335,8 @@ def cluster_states(samples: np.ndarray, link_distance: float):
 
 
 def estimate_fixed_points(system: ControlledMap, *, n_initial: int = 20000, n_steps: int = 4000,
-                          eps: float = 0.02, p=1, seed: int = 0, init_low=(-3.0, -3.0),
-                          init_high=(3.0, 3.0), link_distance: float = 0.3,
+                          eps: float = 0.02, p: float = 1, seed: int = 0, init_low: ArrayLike = (-3.0, -3.0),
+                          init_high: ArrayLike = (3.0, 3.0), link_distance: float = 0.3,
                           max_kept: int | None = None) -> RegionEstimate:
     """Sec. II: keep near-stationary uncontrolled states (Eq. 2), cluster them and average each
     cluster (Eq. 3). Defaults: the paper's ``eps = 0.02``, ``p = 1``; the amount of data, the

@@ -8,9 +8,10 @@ truth for checking results in tests and in the book, and is never read by the me
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .validation import as_batch, check_finite
 
@@ -45,7 +46,7 @@ class ControlledMap(ABC):
     #: (one adaptive ODE solve for all rows) sets False.
     rows_independent: bool = True
 
-    def step(self, x, u=None) -> np.ndarray:
+    def step(self, x: ArrayLike, u: ArrayLike | None = None) -> np.ndarray:
         """One step for N states at once: ``x`` of shape (N, n), ``u`` of shape (N, m) or None (u = 0).
 
         Returns the next states, shape (N, n). A single state of shape (n,) is accepted as N = 1.
@@ -107,7 +108,7 @@ class GumowskiMira(ControlledMap):
         self.eta = float(eta)
         self.input_gain = float(input_gain)
 
-    def f1(self, x):
+    def f1(self, x: np.ndarray | float) -> np.ndarray | float:
         """Eq. (17), written as ``eta x + c - c / (1 + x^2)`` with ``c = 2 (1 - eta)`` (fewer operations)."""
         c = 2.0 * (1.0 - self.eta)
         return self.eta * x + c - c / (1.0 + x * x)
@@ -120,7 +121,8 @@ class GumowskiMira(ControlledMap):
         out[:, 1] = self.f1(x_next) - xk
         return out
 
-    def iterate_uncontrolled(self, x: np.ndarray, y: np.ndarray, steps: int, on_step) -> None:
+    def iterate_uncontrolled(self, x: np.ndarray, y: np.ndarray, steps: int,
+                             on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], object]) -> None:
         """Fast in-place iteration of the uncontrolled map (u = 0) over column arrays ``x``, ``y``.
 
         ``on_step(x_k, y_k, x_{k+1}, y_{k+1})`` is called after every step; it must not keep

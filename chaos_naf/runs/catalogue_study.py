@@ -5,6 +5,9 @@ method cannot hold the fixed point. The maps themselves are :mod:`chaos_naf.ours
 """
 from __future__ import annotations
 
+import os
+from typing import Sequence
+
 import numpy as np
 
 from ..ours.bank import bank_over_starts
@@ -35,8 +38,8 @@ def _loop_measures(system, group, starts, target, region, unit: float, steps: in
             "median_error": float(np.median(error[held])) if held.any() else float("nan")}
 
 
-def catalogue_row(name: str, seeds=tuple(range(20)), cache_dir="_cache", *, train: bool = True,
-                  n_starts: int = 64, eval_seed: int = 0, workers: int | None = None) -> dict:
+def catalogue_row(name: str, seeds: Sequence[int] = tuple(range(20)), cache_dir: str | os.PathLike = "_cache", *,
+                  train: bool = True, n_starts: int = 64, eval_seed: int = 0, workers: int | None = None) -> dict:
     """One map's row of chapter 13, everything measured:
 
     * the attractor: ``dimension``, the share of orbits that diverge, the share of its states in D;

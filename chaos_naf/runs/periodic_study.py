@@ -6,6 +6,7 @@ comes back as arrays, read from ``cache_dir`` when a previous execution stored t
 """
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import numpy as np
@@ -82,7 +83,7 @@ def _job(system: str, period: int, method: str, seeds: list, starts: int, cache_
 
 
 def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], starts: int = 64,
-                cache_dir="_cache") -> dict:
+                cache_dir: str | os.PathLike = "_cache") -> dict:
     """Train ``method`` on the period-``period`` orbit of ``system`` for ``seeds`` (the book's
     settings) and measure every learner from ``starts`` random starts: arrays (see :func:`_compute`),
     computed once and read from ``cache_dir`` afterwards."""
@@ -90,7 +91,8 @@ def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], sta
     return arrays
 
 
-def orbit_studies(cases: Sequence[tuple], seeds: Sequence[int], starts: int = 64, cache_dir="_cache",
+def orbit_studies(cases: Sequence[tuple], seeds: Sequence[int], starts: int = 64,
+                  cache_dir: str | os.PathLike = "_cache",
                   workers: int | None = None) -> dict:
     """:func:`orbit_study` of every ``(system, period, method)`` of ``cases``, those not stored yet
     computed side by side in ``workers`` processes (None: every core; each study on one core, so
