@@ -102,4 +102,4 @@ def test_an_id_with_the_package_prefix_needs_no_import_of_the_package_first():
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["ControlledMapEnv", str(registry.episode_steps("henon"))]
+    assert done.stdout.split() == ["ControlledMapEnv", str(registry.resolve("henon").steps_per_behaviour)]

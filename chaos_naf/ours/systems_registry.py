@@ -51,7 +51,7 @@ if TYPE_CHECKING:
 
 __all__ = ["SystemSpec", "SYSTEMS", "UNITS", "DYSTS_PREFIX", "MAX_KEPT_STATES", "ORBIT_ENVS", "resolve", "default_config",
            "build_task", "rescaled_task_parts", "estimate_region", "system_from_record", "spec_for_record",
-           "make_env", "register_envs", "episode_steps"]
+           "make_env", "register_envs"]
 
 #: The units a learner may see its plant in (see the module's docstring).
 UNITS = ("own", "D")
@@ -182,11 +182,6 @@ def resolve(name: str) -> SystemSpec:
         return _dysts_spec(name)
     raise ValueError(f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)} or {DYSTS_PREFIX}NAME "
                      f"(a map of dysts.maps)")
-
-
-def episode_steps(name: str) -> int:
-    """K of the map's default runs (its gymnasium ``max_episode_steps``)."""
-    return resolve(name).steps_per_behaviour
 
 
 def default_config(name: str, method: str = "paper", **overrides: Any) -> Config:

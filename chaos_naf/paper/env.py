@@ -40,7 +40,7 @@ from .validation import check_integer, check_real_vector
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-__all__ = ["ControlledMapEnv", "GumowskiMiraEnv", "ENV_ID", "register"]
+__all__ = ["ControlledMapEnv", "GumowskiMiraEnv", "ENV_ID"]
 
 ENV_ID = "chaos_naf/GumowskiMira-v0"
 
@@ -178,11 +178,3 @@ class GumowskiMiraEnv(ControlledMapEnv):
 
     def _default_task(self, config: Config) -> Task:
         return _task_for(config)
-
-
-def register() -> None:  # also done by ``import chaos_naf``
-    """Register :data:`ENV_ID` with gymnasium (a second call does nothing), with
-    ``max_episode_steps`` = the paper's K. ``import chaos_naf`` registers the other maps too."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="chaos_naf.paper.env:GumowskiMiraEnv",
-                           max_episode_steps=Config.steps_per_behaviour)
