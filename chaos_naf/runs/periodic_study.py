@@ -19,6 +19,9 @@ from .memo import compute_all, computation
 
 __all__ = ["EXACT_DISTANCE", "EXACT_INPUT", "orbit_study", "orbit_studies", "study_key"]
 
+#: Starts per orbit point of a capture map (along the first coordinate of each box).
+CAPTURE_GRID = 201
+
 #: A start is held *to rounding* when the last p states lie within this of the true orbit ...
 EXACT_DISTANCE = 1e-9
 #: ... with a steady input below this.
@@ -53,6 +56,21 @@ def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts
 
     single = periodic.cycle_act(result.network.of_learners([0]), region, result.bias[:1], result.controller_precision)
     loop = closed_loop(plant, GreedyPolicy(single, region, 1, plant.input_dim), x0[0, :1], 400, record=True)
+    # learner 0's capture map: a grid over every box of D (the first coordinate, the others at the
+    # point), each start's closed loop for K steps: 0 leaves D, 1 ends in D, 2 held to rounding
+    grid = np.linspace(-1.0, 1.0, CAPTURE_GRID)
+    grid_starts = np.concatenate([region.points[i] + np.outer(grid, np.eye(plant.state_dim)[0]) * region.half
+                                  for i in range(region.period)])
+    grid_loop = closed_loop(plant, GreedyPolicy(single, region, 1, plant.input_dim), grid_starts,
+                            config.steps_per_behaviour)
+    grid_tail = closed_loop(plant, GreedyPolicy(single, region, 1, plant.input_dim), grid_loop.final_state,
+                            region.period, record=True)
+    with np.errstate(invalid="ignore"):
+        grid_distance = np.linalg.norm(grid_tail.trajectory[:region.period][:, :, None, :] - truth,
+                                       axis=-1).min(axis=-1).max(axis=0)
+        grid_input = np.abs(grid_tail.inputs).max(axis=(0, 2))
+    grid_in_d = region.contains(grid_tail.trajectory[-1])
+    outcome = np.where(grid_in_d, 1, 0) + (grid_in_d & (grid_distance < EXACT_DISTANCE) & (grid_input < EXACT_INPUT))
     samples = task.estimate.samples
     pick = np.random.default_rng(0).permutation(len(samples))[:3000]
     E = len(seeds)
@@ -68,6 +86,7 @@ def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts
             "captured": measured["captured"], "distance": measured["distance"], "abs_u": measured["abs_u"],
             "policy_line": line, "policy": policy, "bias": result.bias,
             "response": loop.trajectory[:, 0], "response_inputs": loop.inputs[:, 0],
+            "capture_grid": grid, "capture_outcome": outcome.reshape(region.period, len(grid)),
             "self_check_passed": per_learner("self_check_passed", False).astype(bool),
             "certified_distance": per_learner("certified_distance", np.inf).astype(float),
             "attempts": per_learner("attempts", 1).astype(np.int64),
@@ -79,7 +98,7 @@ def _job(system: str, period: int, method: str, seeds: list, starts: int, cache_
     resolve(system)
     return computation("periodic-orbit", study_key(system, period, method, seeds, starts),
                        lambda: _compute(system, period, method, seeds, starts), cache_dir,
-                       required=("captured", "distance", "abs_u", "truth"), sources=("runs/periodic_study.py",))
+                       required=("captured", "distance", "abs_u", "truth", "capture_outcome"), sources=("runs/periodic_study.py",))
 
 
 def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], starts: int = 64,
