@@ -16,6 +16,7 @@ exclude_patterns:
   - runs
   - experiments
   - _ext
+  - _static
   - book/_cache
   - .pytest_cache            # written by a pytest run without -p no:cacheprovider
   - "**/.pytest_cache"
@@ -81,4 +82,6 @@ sphinx:
     numfig: true
     math_numfig: false         # equation numbers are the labels' own (see the report on eq-N)
     html_show_copyright: false
+    html_static_path: ["_static"]
+    html_css_files: ["chaos_naf.css"]   # glued numbers in the text's own weight
     suppress_warnings: []

@@ -1,7 +1,10 @@
 """chaos_naf: model-free control of chaos with continuous deep Q-learning (Ikemoto & Ushio).
 
-The package has three wings, and imports run one way (``runs`` → ``ours`` → ``paper``):
+The package stands on four floors, and imports run one way, down (``runs`` → ``ours`` → ``paper``
+→ ``base``): a floor imports its own modules and those of the floors below it, never one above.
 
+* :mod:`chaos_naf.base` — the ground floor, what every wing may import: the version, the argument
+  checks, atomic files and their ownership; it imports nothing of the package;
 * :mod:`chaos_naf.paper` — the paper's method and nothing else: the controlled map, region
   estimation (Sec. II), reward, NAF network, replay buffer, noise, Algorithm 1, the greedy
   closed-loop engine, the controller file and the gymnasium environment;
@@ -10,18 +13,21 @@ The package has three wings, and imports run one way (``runs`` → ``ours`` → 
 * :mod:`chaos_naf.runs` — run infrastructure: the result cache, the book's runs, ablations, the
   run folder, outcome criteria and intervals, plotting and the command line.
 
-The names below are imported on first use, so ``import chaos_naf`` stays light (no torch until a
-name that needs it is touched). Importing the package registers a gymnasium environment for every
-map (:mod:`chaos_naf.ours.systems_registry`): ``"chaos_naf/GumowskiMira-v0"``
+The root itself imports only :mod:`chaos_naf.base` at module level; the names below are imported
+on first use, so ``import chaos_naf`` stays light (no torch until a name that needs it is touched).
+Importing the package registers a gymnasium environment for every map
+(:func:`chaos_naf.ours.systems_registry.register_envs`, numpy only): ``"chaos_naf/GumowskiMira-v0"``
 (:class:`chaos_naf.paper.env.GumowskiMiraEnv`), ``"chaos_naf/Henon-v0"``, ``"chaos_naf/Logistic-v0"``
-and ``"chaos_naf/RosslerReturnMap-v0"``, each with ``max_episode_steps`` = K of its runs. In the
-``chaos-naf`` command the import first guards the command's start (:func:`_guard_the_command_start`).
+and ``"chaos_naf/RosslerReturnMap-v0"``, each with ``max_episode_steps`` = K of its runs, and the
+periodic orbits ``"chaos_naf/Henon-P2-v0"``, ``"chaos_naf/Logistic-P2-v0"`` and
+``"chaos_naf/Logistic-P3-v0"``. In the ``chaos-naf`` command the import first guards the command's
+start (:func:`_guard_the_command_start`).
 """
 from __future__ import annotations
 
 import importlib
 
-__version__ = "0.1.0"
+from .base.version import __version__
 
 
 def _is_the_command() -> bool:

@@ -1,4 +1,5 @@
-"""Property tests of the bias-removal method's two truth-free steps (chaos_naf.ours.bias_removal):
+"""Property tests of the bias-removal method's two truth-free steps (chaos_naf.ours.forced_equilibria,
+chaos_naf.ours.bias_removal):
 
 * :func:`fixed_point_from_settled`, the fit of step 2, on settled points whose answer is known: the
   states lie on a line ``x(t) = x* + (t - t0) v`` (a random unit ``v`` and a random ``x*``), the inputs
@@ -17,7 +18,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from chaos_naf import Config
-from chaos_naf.ours.bias_removal import SELF_CHECK_MAX_INPUT, fixed_point_from_settled, self_check
+from chaos_naf.ours.bias_removal import SELF_CHECK_MAX_INPUT, self_check
+from chaos_naf.ours.forced_equilibria import fixed_point_from_settled
 from chaos_naf.paper.region import BoxRegion
 from chaos_naf.paper.reward import QuadraticReward
 from chaos_naf.paper.systems import ControlledMap

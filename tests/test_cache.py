@@ -15,7 +15,7 @@ import chaos_naf
 from chaos_naf import Config
 from chaos_naf.ours.bias_removal import BiasRemovalResult
 from chaos_naf.paper.algorithm import TrainingResult
-from chaos_naf.paper.files import dumps_json
+from chaos_naf.base.files import dumps_json
 from chaos_naf.paper.systems import GumowskiMira
 from chaos_naf.runs.cache import TRAINING_SOURCES, cache_key, cached_train
 
@@ -25,8 +25,9 @@ PACKAGE = Path(chaos_naf.__file__).resolve().parent
 
 
 def test_training_sources_are_both_method_wings_and_the_cache():
-    wings = {p.relative_to(PACKAGE).as_posix() for wing in ("paper", "ours") for p in (PACKAGE / wing).glob("*.py")}
-    runs = {"runs/cache.py", "runs/parallel.py", "runs/provenance.py", "runs/result_arrays.py"}
+    wings = {p.relative_to(PACKAGE).as_posix() for wing in ("base", "paper", "ours")
+             for p in (PACKAGE / wing).glob("*.py")}
+    runs = {"runs/cache.py", "runs/parallel.py", "runs/provenance.py", "runs/result_arrays.py", "runs/store.py"}
     assert set(TRAINING_SOURCES) == (wings - {"ours/sb3.py"}) | runs
 
 

@@ -83,7 +83,7 @@ def test_estimate_observes_every_map_of_train(name, capsys):
 @pytest.mark.parametrize("argv, mentions", [
     (["train", "--learners", "-1", "--out", "OUT"], "--learners"),
     (["train", "--learners", "0", "--out", "OUT"], "integer >= 1"),
-    (["train", "--episodes", "2.5", "--out", "OUT"], "--episodes"),
+    (["train", "--behaviours", "2.5", "--out", "OUT"], "--behaviours"),
     (["train", "--method", "nope", "--out", "OUT"], "paper"),
     (["train", "--sigma", "nan", "--out", "OUT"], "finite"),
     (["train", "--learning-rate", "inf", "--out", "OUT"], "finite"),
@@ -233,15 +233,15 @@ def test_a_run_that_cannot_be_written_keeps_its_trained_learners(tmp_path, monke
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")  # the trainer's progress text on all-NaN rewards
 def test_bias_removal_method_implies_its_settings(tmp_path):
     out = tmp_path / "run"
-    without_episodes = [a for k, a in enumerate(TINY_TRAIN) if "-M" not in TINY_TRAIN[max(k - 1, 0):k + 1]]
-    assert "-M" not in without_episodes and len(without_episodes) == len(TINY_TRAIN) - 2
-    assert cli.main(["train", *without_episodes, "-E", "1", "--probe-steps", "50", "--retrain-attempts", "1",
+    without_behaviours = [a for k, a in enumerate(TINY_TRAIN) if "-M" not in TINY_TRAIN[max(k - 1, 0):k + 1]]
+    assert "-M" not in without_behaviours and len(without_behaviours) == len(TINY_TRAIN) - 2
+    assert cli.main(["train", *without_behaviours, "-E", "1", "--probe-steps", "50", "--retrain-attempts", "1",
                      "--method", "bias-removal", "--out", str(out)]) == 0   # the method's own behaviours
     summary = _strict_json((out / "summary.json").read_text())
     expected = Config.for_method("bias-removal", retrain_attempts=1)
     assert summary["config"]["method"] == "bias-removal"
     assert summary["config"]["ou_sigma"] == expected.ou_sigma and summary["config"]["td_target_clip"] == 0.0
-    assert summary["config"]["behaviours"] == expected.behaviours == summary["episodes"]
+    assert summary["config"]["behaviours"] == expected.behaviours == summary["behaviours"]
     assert summary["config"]["retrain_attempts"] == 1
     row = summary["learners"][0]
     assert {"bias", "fixed_point_estimate", "self_check_passed", "attempts", "trained_seed", "restarts",
@@ -310,7 +310,7 @@ def test_evaluate_rejects_a_folder_without_summary(tmp_path, capsys):
 def test_train_run_in_python_writes_the_folder_the_command_writes(run_dir, tmp_path):
     """``chaos_naf.train_run`` is the command's training and writing: the same files, the same numbers."""
     import chaos_naf
-    from chaos_naf.paper.files import dumps_json
+    from chaos_naf.base.files import dumps_json
     from chaos_naf.paper.task import make_task
 
     recorded = json.loads((run_dir / "summary.json").read_text())
@@ -325,6 +325,39 @@ def test_train_run_in_python_writes_the_folder_the_command_writes(run_dir, tmp_p
     history, again = np.load(run_dir / "history.npz"), np.load(tmp_path / "run" / "history.npz")
     for key in history.files:
         np.testing.assert_array_equal(history[key], again[key])
+
+
+def test_the_readme_table_of_config_flags_lists_exactly_config_flags_with_their_defaults():
+    """README's table of the flags of train that set Config fields is cli.config_flag_table(): the
+    flags of CONFIG_FLAGS, in their order, with the defaults and the help --help shows."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    table = cli.config_flag_table()
+    assert table in readme
+    rows = readme[readme.index(table.splitlines()[0]):].split("\n\n")[0].splitlines()[2:]
+    assert [row.split("`")[1].split()[0] for row in rows] == [flag.flag for flag in cli.CONFIG_FLAGS]
+    for row, flag in zip(rows, cli.CONFIG_FLAGS):
+        assert f"| `{flag.field}` | {Config.__dataclass_fields__[flag.field].default}".replace("None", "none") in row
+
+
+def test_the_summary_records_behaviours_and_an_older_summary_s_episodes_read_as_behaviours(run_dir, tmp_path,
+                                                                                            capsys):
+    import shutil
+
+    from chaos_naf.runs.run_folder import read_summary
+
+    summary = _strict_json((run_dir / "summary.json").read_text())
+    assert summary["behaviours"] == summary["config"]["behaviours"] == 2 and "episodes" not in summary
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old)
+    summary["episodes"] = summary.pop("behaviours")
+    (old / "summary.json").write_text(json.dumps(summary))
+    again = read_summary(old)
+    assert again["behaviours"] == 2 and "episodes" not in again
+    assert cli.main(["train", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--behaviours M, -M M" in text and "--episodes" not in text
 
 
 def test_the_flags_that_set_config_fields_come_from_one_table_with_the_fields_docstrings(capsys):

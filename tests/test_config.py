@@ -177,9 +177,11 @@ def test_methods_listed():
     from chaos_naf.paper.algorithm import train as algorithm_1
 
     assert METHODS["paper"].stage is algorithm_1 and METHODS["paper"].finish is None
-    from chaos_naf.ours.bias_removal import finish_training, first_stage
+    assert METHODS["paper"].calibrate is None and METHODS["paper"].check is None
+    from chaos_naf.ours.bias_removal import find_bias, finish_training, first_stage, self_check
 
     assert METHODS["bias-removal"].stage is first_stage and METHODS["bias-removal"].finish is finish_training
+    assert METHODS["bias-removal"].calibrate is find_bias and METHODS["bias-removal"].check is self_check
 
 
 def test_for_method_applies_overrides_after_the_settings():
@@ -238,7 +240,7 @@ def test_a_cuda_device_this_machine_lacks_is_one_line_naming_it(device, monkeypa
 def test_a_cuda_device_torch_sees_is_accepted_and_resolved(monkeypatch):
     import torch
 
-    from chaos_naf.paper.validation import resolve_device
+    from chaos_naf.base.validation import resolve_device
 
     _torch_sees(monkeypatch, 2)
     for device in ("cuda", "cuda:0", "cuda:1"):
@@ -264,7 +266,8 @@ def test_devices_the_learners_cannot_use_are_refused(device, message, monkeypatc
 def test_the_cpu_needs_no_gpu_and_one_function_resolves_the_device(monkeypatch):
     import torch
 
-    from chaos_naf.paper import algorithm, network, validation
+    from chaos_naf.base import validation
+    from chaos_naf.paper import algorithm, network
 
     _torch_sees(monkeypatch, 0)
     assert Config(device="cpu").device == "cpu" and Config(device="cpu:0").device == "cpu:0"

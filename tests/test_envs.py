@@ -103,3 +103,29 @@ def test_an_id_with_the_package_prefix_needs_no_import_of_the_package_first():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["ControlledMapEnv", str(registry.resolve("henon").steps_per_behaviour)]
+
+
+def test_the_registration_is_light():
+    """In a fresh interpreter: gymnasium loads nothing of the package by itself (Gymnasium 1.x
+    reads no plugin entry points); ``import chaos_naf`` registers every id without importing torch
+    or numba (string entry points, numpy only), and the ids can then be made."""
+    code = textwrap.dedent("""
+        import sys, warnings
+        import gymnasium
+        assert "chaos_naf" not in sys.modules and "torch" not in sys.modules
+        import chaos_naf
+        ids = sorted(key for key in gymnasium.registry if key.startswith("chaos_naf/"))
+        heavy = sorted(name for name in ("torch", "numba", "scipy", "matplotlib") if name in sys.modules)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")      # the env checker's advice on the action range
+            env = gymnasium.make("chaos_naf/Henon-v0")
+            env.reset(seed=0)
+        print(" ".join(ids))
+        print(" ".join(heavy) or "-")
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    ids, heavy = done.stdout.splitlines()[-2:]
+    expected = {spec.env_id for spec in registry.SYSTEMS.values()} | set(registry.ORBIT_ENVS.values())
+    assert set(ids.split()) == expected and len(expected) == 7
+    assert heavy == "-"

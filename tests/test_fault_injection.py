@@ -33,11 +33,12 @@ import torch
 
 import chaos_naf.ours.methods as methods_module
 import chaos_naf.runs.cache as cache_module
+import chaos_naf.runs.store as store_module
 from chaos_naf.ours.maps import Henon, Rescaled
 from chaos_naf.ours.methods import Config
 from chaos_naf.paper.config import AlgorithmConfig, ConfigError
 from chaos_naf.paper.controller import Controller, ControllerFileError
-from chaos_naf.paper.files import host_name, usual_mode, write_atomically
+from chaos_naf.base.files import host_name, usual_mode, write_atomically
 from chaos_naf.paper.region import BoxRegion
 from chaos_naf.paper.systems import ControlledMap, GumowskiMira
 from chaos_naf.runs import cli
@@ -166,7 +167,7 @@ class Reader(ControlledMap):
     assert cache_key(tiny_config, [0], Reader()) != before
     plain = cache_key(tiny_config, [0])
     for library in ("scipy", "numpy", "torch", "python"):
-        monkeypatch.setitem(cache_module._LIBRARIES, library, "0.0-other")
+        monkeypatch.setitem(store_module.VERSIONS, library, "0.0-other")
         assert cache_key(tiny_config, [0]) != plain, library
         monkeypatch.undo()
 
@@ -202,7 +203,7 @@ def _rewrite(path: Path, change) -> None:
         arrays = {k: data[k] for k in data.files}
     meta = json.loads(str(arrays.pop("meta")))
     change(arrays, meta)
-    meta["arrays"] = cache_module._manifest(arrays)
+    meta["arrays"] = store_module.manifest(arrays)
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(path, **arrays)
 

@@ -1,7 +1,9 @@
 """The package's layout, read from the source with ``ast`` (nothing is imported):
 
-* imports run one way, ``runs`` → ``ours`` → ``paper``: the paper's wing imports no other wing (the
-  package root only for ``__version__``), ours imports nothing of ``runs``;
+* the package stands on four floors and imports run one way, down, ``runs`` → ``ours`` → ``paper``
+  → ``base``: the ground floor ``base`` imports nothing of the package outside itself, the paper's
+  wing only ``base`` and itself, ours nothing of ``runs`` nor the package root, and the root at
+  module level only ``base``;
 * no module reaches into another's private names (``from x import _y``, ``module._y``);
 * the package's import graph, counting imports inside functions as well, has no cycle;
 * every module a wing's table of contents lists exists.
@@ -21,7 +23,9 @@ import pytest
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent / "chaos_naf"
 ROOT = "chaos_naf"
-WINGS = ("paper", "ours", "runs")
+#: The floors, lowest first: a module of one imports its own floor and those below it.
+FLOORS = ("base", "paper", "ours", "runs")
+WINGS = FLOORS
 
 
 def _module_name(path: Path) -> str:
@@ -118,31 +122,63 @@ def test_the_reading_sees_the_packages_imports():
     assert "chaos_naf.paper.evaluation" in graph["chaos_naf.paper.algorithm"]           # from .evaluation import
     assert "chaos_naf.paper.algorithm" in graph["chaos_naf.ours.methods"]               # from ..paper import algorithm
     assert "chaos_naf.ours.methods" in graph["chaos_naf.runs.cache"]                    # from ..ours.methods import
-    assert ROOT in graph["chaos_naf.paper.controller"]                                  # in a function: from .. import
+    assert "chaos_naf.base.version" in graph["chaos_naf.paper.controller"]              # in a function: from ..base.version
+    assert "chaos_naf.base.validation" in graph["chaos_naf.paper.config"]               # from ..base.validation import
+    assert "chaos_naf.base.version" in graph[ROOT]                                      # the root: from .base.version
     assert _resolve("chaos_naf.paper", 1, "algorithm") == "chaos_naf.paper.algorithm"   # in a package's __init__
     assert _resolve("chaos_naf.paper.controller", 2, None) == ROOT
     assert Import("chaos_naf.ours.methods", ROOT, "cached_train", 1).targets() == {ROOT, "chaos_naf.runs.cache"}
 
 
 # ------------------------------------------------------------------------------- (a) one direction
-def test_the_papers_wing_imports_no_other_wing():
-    bad = []
-    for name, imports in IMPORTS.items():
-        if _wing(name) != "paper":
-            continue
-        for i in imports:
-            for target in i.targets():
-                if target == ROOT and i.module == ROOT and i.name == "__version__":
-                    continue
-                if _wing(target) != "paper":
-                    bad.append(f"{i} ({target})")
-    assert not bad, "chaos_naf.paper may import only itself (and the root's __version__):\n" + "\n".join(bad)
+def _imports_beyond(floor: str, allowed: set) -> list[str]:
+    """The imports of ``floor``'s modules whose targets lie outside the floors ``allowed`` (the
+    package root is none of them)."""
+    return [f"{i} ({target})" for name, imports in IMPORTS.items() if _wing(name) == floor
+            for i in imports for target in i.targets() if _wing(target) not in allowed]
+
+
+def test_the_ground_floor_imports_nothing_of_the_package():
+    bad = _imports_beyond("base", {"base"})
+    assert not bad, "chaos_naf.base may import nothing of the package outside itself:\n" + "\n".join(bad)
+
+
+def test_the_papers_wing_imports_only_the_ground_floor_and_itself():
+    bad = _imports_beyond("paper", {"base", "paper"})
+    assert not bad, "chaos_naf.paper may import only chaos_naf.base and itself:\n" + "\n".join(bad)
 
 
 def test_our_wing_imports_nothing_of_the_runs():
-    bad = [f"{i} ({target})" for name, imports in IMPORTS.items() if _wing(name) == "ours"
-           for i in imports for target in i.targets() if _wing(target) == "runs"]
-    assert not bad, "chaos_naf.ours may not import chaos_naf.runs:\n" + "\n".join(bad)
+    bad = _imports_beyond("ours", {"base", "paper", "ours"})
+    assert not bad, "chaos_naf.ours may import only chaos_naf.base, chaos_naf.paper and itself:\n" + "\n".join(bad)
+
+
+def test_no_floor_imports_one_above_it():
+    bad = [f"{i} ({target})" for name, imports in IMPORTS.items() if _wing(name) is not None
+           for i in imports for target in i.targets()
+           if _wing(target) is not None and FLOORS.index(_wing(target)) > FLOORS.index(_wing(name))]
+    assert not bad, "imports that run up a floor:\n" + "\n".join(bad)
+
+
+def test_the_root_imports_only_the_ground_floor_at_module_level():
+    """The root's statements outside its functions import no floor but ``base`` (the names of its
+    lazy ``_EXPORTS`` are imported by ``importlib`` on first use, which this reading does not see;
+    the imports inside its functions run when they are called)."""
+    module_level = []
+
+    def visit(node):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
+            return
+        module_level.append(node)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(TREES[ROOT])
+    lines = {node.lineno for node in module_level if isinstance(node, (ast.Import, ast.ImportFrom))}
+    bad = [f"{i} ({target})" for i in IMPORTS[ROOT] if i.line in lines
+           for target in i.targets() if _wing(target) != "base"]
+    assert not bad, "the package root may import only chaos_naf.base at module level:\n" + "\n".join(bad)
+    assert any(_wing(target) == "base" for i in IMPORTS[ROOT] if i.line in lines for target in i.targets())
 
 
 # ------------------------------------------------------------------------------- (b) privacy

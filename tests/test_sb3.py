@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from chaos_naf import Config  # noqa: E402
-from chaos_naf.ours.bias_removal import closed_loop_fixed_point  # noqa: E402
+from chaos_naf.ours.fixed_point_probe import closed_loop_fixed_point  # noqa: E402
 from chaos_naf.ours.sb3 import ENV_ID, PreparedStarts, SB3Actors, actor_layers, sb3_settings  # noqa: E402
 from chaos_naf.paper.evaluation import grid_over_region  # noqa: E402
 

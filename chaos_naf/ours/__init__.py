@@ -5,7 +5,9 @@ module                 what
 =====================  ================================================================
 ``methods``            the method registry (``paper``, ``bias-removal``), :class:`Config`, ``train``
 ``restarts``           restart learners that fail a truth-free capture check
-``bias_removal``       closed-loop fixed-point probe, bias removal, self-check, retraining
+``forced_equilibria``  the fixed point from settled forced equilibria: the curve fit, its certified distance
+``fixed_point_probe``  the closed-loop fixed-point probe: runs with shifted inputs, re-probes, the estimate
+``bias_removal``       the bias-removal method: bias removal, self-check, retraining
 ``baselines``          OGY and delayed feedback, local models, LQR, delayed-feedback spectra
 ``bank``               many controllers side by side as one control law
 ``maps``               Hénon, logistic, a plant in the units of D

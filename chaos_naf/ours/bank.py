@@ -14,7 +14,7 @@ import numpy as np
 from ..paper.controller import Controller
 from ..paper.evaluation import inputs_of
 from ..paper.network import numpy_policy
-from ..paper.validation import check_states
+from ..base.validation import check_states
 from .baselines import DelayedFeedbackController, OGYController
 from .robustness import perturbed_closed_loop
 

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 
 from ..paper.region import BoxRegion
 from ..paper.systems import ControlledMap
-from ..paper.validation import check_positive, check_states, check_vector
+from ..base.validation import check_positive, check_states, check_vector
 
 __all__ = ["linearize", "identify_affine_model", "dlqr_gain", "OGYController", "DelayedFeedbackController",
            "as_gain", "dfc_eigenvalues", "dfc_rest_radius", "dfc_spectral_radius"]

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..paper.systems import CompiledForm, ControlledMap
-from ..paper.validation import check_finite
+from ..base.validation import check_finite
 
 __all__ = ["MAP_NAMES", "ACTUATORS", "DystsMap", "map_settings", "attractor", "true_fixed_points",
            "multipliers", "nonsmooth", "best_dfc_gain", "HALF_WIDTH_SHARE", "GAIN_PER_HALF_WIDTH", "EPS_PER_HALF_WIDTH",

@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
 from ..paper.systems import ControlledMap
-from ..paper.validation import as_batch, check_number
+from ..base.validation import as_batch, check_number
 from .baselines import linearize
 
 if TYPE_CHECKING:

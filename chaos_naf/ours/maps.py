@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..paper.systems import CompiledForm, ControlledMap
-from ..paper.validation import check_finite
+from ..base.validation import check_finite
 
 __all__ = ["Henon", "Logistic", "Rescaled"]
 

@@ -18,10 +18,11 @@ from ..paper import algorithm
 from ..paper.algorithm import Evaluations, TrainingResult, torch_threads_for
 from ..paper.config import AlgorithmConfig, ConfigError, checked_init
 from ..paper.task import Task, make_task
-from ..paper.validation import check_integer, check_number, check_seeds
-from .bias_removal import BiasRemovalResult, finish_training, first_stage
+from ..base.validation import check_integer, check_number, check_seeds
+from .bias_removal import BiasRemovalResult, find_bias, finish_training, first_stage, self_check
 
 if TYPE_CHECKING:
+    import numpy as np
     import torch
 
     from ..paper.algorithm import BehaviourHook, Learners
@@ -45,8 +46,7 @@ class Config(AlgorithmConfig):
     restarts nothing; ``bias-removal`` checks after behaviours 6 and 12: a learner stuck with
     V ~ -q everywhere (leaving D looks as good as staying) rarely recovers, and a fresh learner
     captures within 6-8 behaviours in about 5 of 6 cases (measured when the method was designed;
-    the book reports how many learners of its run were restarted, in the chapter on the learned
-    controller)."""
+    the book reports how many learners of its run were restarted, in its chapter on bias removal)."""
     probe_offsets: tuple = (-0.05, 0.05, -0.1, 0.1)
     """``bias-removal`` only: constant input offsets of the closed-loop fixed-point probe."""
     probe_spacings: tuple = (0.01, 0.001)
@@ -118,7 +118,7 @@ class Config(AlgorithmConfig):
     def for_method(cls, method: str = "paper", **overrides: Any) -> "Config":
         """The configuration of a method of :data:`METHODS`: its settings, then ``overrides``.
         ``bias-removal`` trains its first stage with sigma = 0.5 and TD targets clipped to <= 0 for
-        20 behaviours, settings that capture reliably (the chapter on the learned controller, and its
+        20 behaviours, settings that capture reliably (the book's chapter on bias removal, and its
         ablation)."""
         if not isinstance(method, str) or method not in METHODS:
             raise ConfigError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -133,7 +133,14 @@ class Method:
     (None: nothing) then works on the trained learners in place, ``finish(result, progress, *,
     hooks, evaluations)`` (the bias removal's probes, self-check and retraining), each learner's
     outcome its own, so that groups of learners may be finished apart
-    (:func:`~chaos_naf.runs.parallel.train_in_parallel`). :meth:`run` is the two in turn."""
+    (:func:`~chaos_naf.runs.parallel.train_in_parallel`). :meth:`run` is the two in turn.
+
+    Trained weights become the method's controller without training by ``calibrate(result,
+    progress)`` (None: the policy as learned), in place (the bias removal's probe and bias,
+    :func:`~chaos_naf.ours.bias_removal.find_bias`); ``check(result)`` (None: none) is the method's
+    truth-free check of those controllers, a bool per learner (E,)
+    (:func:`~chaos_naf.ours.bias_removal.self_check`). Fine-tuning on a changed plant
+    (:mod:`chaos_naf.ours.relearning`) uses both."""
 
     name: str
     description: str
@@ -141,6 +148,8 @@ class Method:
     stage: Callable[..., TrainingResult]
     result_type: type
     finish: Callable[..., None] | None = None
+    calibrate: Callable[[TrainingResult, bool], None] | None = None
+    check: Callable[[TrainingResult], np.ndarray] | None = None
 
     def run(self, config: AlgorithmConfig, seeds: Sequence[int], *, task: Task | None = None, progress: bool = True,
             initial_params: Sequence[torch.Tensor] | None = None, hooks: Sequence[BehaviourHook] = (),
@@ -165,7 +174,7 @@ METHODS: dict[str, Method] = {
         "u = mu(s) - mu(s*).",
         {"ou_sigma": 0.5, "td_target_clip": 0.0, "behaviours": 20, "restart_checks": (6, 12), "retrain_attempts": 2,
          "probe_precision": "float64", "probe_tolerance": 1e-13, "probe_refinements": 3, "self_check_distance": 1e-6},
-        first_stage, BiasRemovalResult, finish_training),
+        first_stage, BiasRemovalResult, finish_training, find_bias, self_check),
 }
 
 #: Settings each method changes from the defaults (the paper's method changes nothing).

@@ -35,19 +35,19 @@ Jacobian) is ground truth for checking; the method never reads it.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
-import torch
 
 from ..paper.algorithm import LearnerStreams, TrainingResult, greedy_metrics, value_extremes
 from ..paper.evaluation import GreedyPolicy, closed_loop, random_starts
 from ..paper.region import CycleRegion, cluster_states, true_orbit
 from ..paper.systems import ControlledMap
 from ..paper.task import Task
-from .bias_removal import RETRAIN_SEED_STRIDE, SELF_CHECK_MAX_INPUT
+from .bias_removal import (RETRAIN_SEED_STRIDE, SELF_CHECK_MAX_INPUT, recorded_values, replace_learners,
+                           result_from_stage)
 
 if TYPE_CHECKING:
     from ..paper.algorithm import BehaviourHook
@@ -382,25 +382,15 @@ class CycleResult(TrainingResult):
     restarts: np.ndarray | None = None
     first_attempt_policy_capture: np.ndarray | None = None  #: mu(obs) itself, after the first training
 
-    @classmethod
-    def from_stage(cls, stage: TrainingResult, **values: Any) -> "CycleResult":
-        base = {f.name: getattr(stage, f.name) for f in fields(TrainingResult)}
-        base["final"] = dict(stage.final)
-        return cls(**{**base, **values})
-
     @property
     def controller_precision(self) -> str:
-        return self.config.probe_precision if self.config.method == "bias-removal" else "float32"
+        return self.config.probe_precision if _removes_bias(self.config) else "float32"
 
     def learner_record(self, i: int) -> dict:
-        record = super().learner_record(i)
-        record["period"] = int(self.period)
-        if self.attempts is not None:
-            record["attempts"] = int(self.attempts[i])
-        if self.self_check_passed is not None:
-            record["self_check_passed"] = bool(self.self_check_passed[i])
-            record["certified_distance"] = float(self.certified_distance[i])
-        return record
+        return {**super().learner_record(i), "period": int(self.period),
+                **recorded_values(self, i, (("attempts", "attempts", int),
+                                            ("self_check_passed", "self_check_passed", bool),
+                                            ("certified_distance", "certified_distance", float)))}
 
     def act(self) -> EnsembleAct:
         """The learners' controllers as one policy on observations (E, B, obs_dim)."""
@@ -425,15 +415,15 @@ def _first_stage(config, seeds, task, progress, hooks=()) -> CycleResult:
 
     period = task.region.period
     m = task.system.input_dim
-    if config.method == "bias-removal":
+    if _removes_bias(config):
         restarts = CaptureCheckRestarts(config.restart_checks, config.behaviours)
         stage = train(config, seeds, task=task, progress=progress, hooks=[restarts, *hooks])
         counts = restarts.counts
     else:
         stage = train(config, seeds, task=task, progress=progress, hooks=list(hooks))
         counts = np.zeros(len(seeds), dtype=np.int64)
-    result = CycleResult.from_stage(stage, period=period, restarts=counts,
-                                    attempts=np.ones(len(seeds), dtype=np.int64))
+    result = result_from_stage(CycleResult, stage, period=period, restarts=counts,
+                               attempts=np.ones(len(seeds), dtype=np.int64))
     result.bias = np.zeros((len(seeds), period, m))
     return result
 
@@ -445,7 +435,7 @@ def train_cycle(config: Config, seeds: Sequence[int], task: Task, *, progress: b
     from fresh seeds of the learners that fail it. ``hooks`` see every behaviour of every stage
     (a progress log: the retrainings are its later stages)."""
     result = _first_stage(config, seeds, task, progress, hooks)
-    if config.method != "bias-removal":
+    if not _removes_bias(config):
         return result
     result.first_attempt_policy_capture = result.final["capture_fraction"].copy()
     _remove_cycle_bias(result)
@@ -456,22 +446,17 @@ def train_cycle(config: Config, seeds: Sequence[int], task: Task, *, progress: b
         retry = _first_stage(config, [result.seeds[i] + RETRAIN_SEED_STRIDE * attempt for i in failed], task,
                              progress, hooks)
         _remove_cycle_bias(retry)
-        with torch.no_grad():
-            for own, new in zip(result.network.params, retry.network.params):
-                own[failed] = new.detach()
-        result.network.weights_changed()
-        for key, values in retry.history.items():
-            result.history[key][:, failed] = values
-        for key, values in retry.final.items():
-            result.final[key][failed] = values
-        for name in ("bias", "settled_cycles", "sensitivity", "self_check_passed", "certified_distance",
-                     "restarts"):
-            getattr(result, name)[failed] = getattr(retry, name)
-        result.attempts[failed] += 1
-        result.wall_time_s += retry.wall_time_s
-        for row, seed in zip(failed, retry.trained_seeds):
-            result.trained_seeds[row] = seed
+        replace_learners(result, failed, retry, ("bias", "settled_cycles", "sensitivity", "self_check_passed",
+                                                 "certified_distance", "restarts"))
     return result
+
+
+def _removes_bias(config: Config) -> bool:
+    """Whether ``config``'s method removes the learned policy's bias (asked of its registered
+    :class:`~chaos_naf.ours.methods.Method`)."""
+    from .methods import METHODS
+
+    return METHODS[config.method].calibrate is not None
 
 
 # ------------------------------------------------------------------------------ the CLI's entry
@@ -529,7 +514,7 @@ def train_orbit(system_name: str, period: int = 1, method: str = "paper", seeds:
     :class:`CycleResult`; its controllers (:meth:`chaos_naf.paper.controller.Controller.from_training`)
     record the period and the estimated orbit."""
     from ..paper.algorithm import torch_threads_for
-    from ..paper.validation import check_seeds
+    from ..base.validation import check_seeds
     from . import systems_registry
     from .methods import train
 
@@ -546,9 +531,6 @@ def train_orbit(system_name: str, period: int = 1, method: str = "paper", seeds:
         return train_cycle(config, seeds, task, progress=progress)
 
 
-_ORBIT_TASKS: dict = {}
-
-
 def make_orbit_env(system: str, period: int, config: Config | None = None, task: Task | None = None,
                    **kwargs: Any) -> ControlledMapEnv:
     """The gymnasium environment of the period-``period`` orbit of map ``system`` (the entry point
@@ -558,16 +540,15 @@ def make_orbit_env(system: str, period: int, config: Config | None = None, task:
     per process and config; the observation is the learner's (the deviation from the nearest
     orbit point in units of D, and that point's one-hot code), the reward Eq. (6) against the
     orbit's next point. Other arguments go to :class:`~chaos_naf.paper.env.ControlledMapEnv`."""
-    from ..paper.env import ControlledMapEnv
+    from ..paper.env import ControlledMapEnv, task_once
     from . import systems_registry
 
     period = _check_period(period)
     config = default_config(system, period) if config is None else config
     if task is None:
-        key = (systems_registry.resolve(system).name, period, config.fingerprint())
-        if key not in _ORBIT_TASKS:
-            _ORBIT_TASKS[key] = make_cycle_task(systems_registry.resolve(system).build(config), config, period)
-        task = _ORBIT_TASKS[key]
+        spec = systems_registry.resolve(system)
+        task = task_once(("make_cycle_task", spec.name, period, config.fingerprint()),
+                         lambda: make_cycle_task(spec.build(config), config, period))
     return ControlledMapEnv(config, task, **kwargs)
 
 

@@ -30,8 +30,8 @@ from ..paper.controller import Controller
 from ..paper.region import BoxRegion
 from ..paper.systems import GumowskiMira
 from ..paper.task import make_task
-from ..paper.validation import check_integer
-from .bias_removal import BiasRemovalResult, find_bias, self_check
+from ..base.validation import check_integer
+from .methods import METHODS
 
 __all__ = ["RelearningStage", "RelearningPlan", "relearning_plan", "relearn", "relearn_arrays",
            "stages_from_arrays"]
@@ -138,17 +138,18 @@ def relearn_arrays(plan: RelearningPlan, progress: bool = False) -> dict:
 
 
 def _finished_stage(config, seeds, task, params, progress, checked: bool) -> TrainingResult:
-    """A stage's learners from their weights, as the method leaves them after training: for
-    bias-removal the probe and the bias removal re-run on the new plant (:func:`find_bias`, no
-    re-evaluation), and where ``checked`` its self-check (what a run of the method with neither
-    restarts nor retraining ends with; stage 0, no training, is not checked)."""
+    """A stage's learners from their weights, as the method leaves them after training: the
+    method's ``calibrate`` re-run on the new plant (:class:`~chaos_naf.ours.methods.Method`; for
+    bias-removal the probe and the bias removal, no re-evaluation), and where ``checked`` its
+    ``check`` (what a run of the method with neither restarts nor retraining ends with; stage 0, no
+    training, is not checked)."""
+    method = METHODS[config.method]
     network = ensemble_for(config, task.system, params, config.device)
-    kind = BiasRemovalResult if config.method == "bias-removal" else TrainingResult
-    stage = kind(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
-    if config.method == "bias-removal":
-        find_bias(stage, progress)
-        if checked:
-            stage.self_check_passed = self_check(stage)
+    stage = method.result_type(config, list(seeds), task, network, history={}, final={}, wall_time_s=0.0)
+    if method.calibrate is not None:
+        method.calibrate(stage, progress)
+    if checked and method.check is not None:
+        stage.self_check_passed = method.check(stage)
     return stage
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..paper.evaluation import SelectableControlLaw, as_input_columns, closed_loop, inputs_of
 from ..paper.systems import GumowskiMira
-from ..paper.validation import check_number, check_positive
+from ..base.validation import check_number, check_positive
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike

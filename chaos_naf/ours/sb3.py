@@ -10,7 +10,7 @@ Everything of the agents is SB3's own (``stable-baselines3`` 2.x, CPU torch); th
   paper's start distribution, drawn in batches (:class:`PreparedStarts`);
 * turns trained actors back into the package's objects (:class:`SB3Actors`): a network with
   ``n_learners`` and ``act(s, precision)``, which the model-free fixed-point probe of
-  :func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` takes as it takes a NAF, and
+  :func:`~chaos_naf.ours.fixed_point_probe.closed_loop_fixed_point` takes as it takes a NAF, and
   :class:`~chaos_naf.paper.controller.Controller` objects (``u = mu(x - x_hat_f) - bias`` inside D,
   0 outside, the NAF's greedy policy) for :func:`~chaos_naf.paper.evaluation.closed_loop`.
 
@@ -176,7 +176,7 @@ class SB3Actors:
     * :meth:`act` — ``mu(s) = mu_scale tanh(·)`` for transformed states (E, B, n) or (E, n), no
       gating, in float32 (the network's own precision; tanh in float64, as a controller) or float64
       (the same weights in double precision), as :meth:`~chaos_naf.paper.network.NAFEnsemble.act`:
-      what :func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` probes;
+      what :func:`~chaos_naf.ours.fixed_point_probe.closed_loop_fixed_point` probes;
     * :meth:`controllers` — one :class:`~chaos_naf.paper.controller.Controller` per learner, the
       greedy policy ``mu(x - x_hat_f) - bias`` in D and 0 outside, for ``closed_loop`` (batched by
       :class:`~chaos_naf.ours.bank.ControllerBank`).
@@ -239,7 +239,7 @@ class SB3Actors:
     def controllers(self, region: BoxRegion, bias: ArrayLike | None = None,
                     precision: str = "float32") -> list[Controller]:
         """One :class:`~chaos_naf.paper.controller.Controller` per learner on ``region``, with
-        ``bias`` (E, m) subtracted (e.g. a :class:`~chaos_naf.ours.bias_removal.FixedPointProbe`'s)."""
+        ``bias`` (E, m) subtracted (e.g. a :class:`~chaos_naf.ours.fixed_point_probe.FixedPointProbe`'s)."""
         bias = np.zeros((self.n_learners, self.input_dim)) if bias is None else np.asarray(bias, dtype=float)
         return [Controller(self.learner(i), self.mu_scale, region, bias=bias[i], precision=precision)
                 for i in range(self.n_learners)]

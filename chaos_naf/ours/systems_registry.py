@@ -18,7 +18,7 @@ own maps. Its settings are those of a new map: chapter 8's schedule and units, w
 the half-width of D and ``eps`` from the map's uncontrolled orbit
 (:func:`~chaos_naf.ours.catalogue.map_settings`), computed when first asked for.
 
-The settings are the book's: the paper's for Gumowski–Mira (chapters 1–6), chapter 8's ``MAPS``,
+The settings are the book's: the paper's for Gumowski–Mira (chapters 1–6 and 14), chapter 8's ``MAPS``,
 ``OBSERVE``, ``COMMON`` and ``PROBES`` for Hénon and the logistic map, chapter 9's ``COMMON`` for
 the Rössler return map. They are given in the plant's own units.
 
@@ -275,18 +275,6 @@ def system_from_record(record: Mapping) -> ControlledMap:
 
 
 # ------------------------------------------------------------------------------------ gymnasium
-_TASKS: "OrderedDict[tuple, tuple]" = OrderedDict()
-
-
-def _task_for(name: str, config, units: str):
-    key = (name, units, config.fingerprint())
-    if key not in _TASKS:
-        if len(_TASKS) >= 8:
-            _TASKS.popitem(last=False)
-        _TASKS[key] = build_task(name, config, units)
-    return _TASKS[key]
-
-
 def make_env(system: str = "gumowski-mira", config: AlgorithmConfig | None = None, task: Task | None = None,
              units: str | None = None, **kwargs: Any) -> ControlledMapEnv:
     """The gymnasium environment of map ``system`` (the entry point of its registered id).
@@ -296,11 +284,13 @@ def make_env(system: str = "gumowski-mira", config: AlgorithmConfig | None = Non
     per process; the learner's config then drives the environment (K, the start box). With
     ``task``, ``config`` is the learner's config as given. Other arguments go to
     :class:`~chaos_naf.paper.env.ControlledMapEnv`."""
-    from ..paper.env import ControlledMapEnv
+    from ..paper.env import ControlledMapEnv, task_once
 
     if task is None:
         config = default_config(system) if config is None else config
-        config, task = _task_for(resolve(system).name, config, resolve(system).units if units is None else units)
+        name, units = resolve(system).name, resolve(system).units if units is None else units
+        config, task = task_once(("build_task", name, units, config.fingerprint()),
+                                 lambda: build_task(name, config, units))
     elif config is None:
         if (resolve(system).units if units is None else units) != "own":
             raise ValueError(f"with a task of {system!r} in units of D, pass the learner's config too "

@@ -1,4 +1,5 @@
-"""The paper's method, Ikemoto & Ushio (2019), and nothing else (it imports no other wing).
+"""The paper's method, Ikemoto & Ushio (2019), and nothing else (it imports no other wing, only
+:mod:`chaos_naf.base`, the ground floor: argument checks, atomic files, the version).
 
 =====================  ================================================================
 module                 paper
@@ -17,7 +18,5 @@ module                 paper
 ``evaluation``         the greedy closed loop (Fig. 2, 7) and its metrics: the one engine
 ``controller``         a trained greedy policy as a file (Fig. 8)
 ``env``                the task as a gymnasium environment
-``validation``         argument checks shared by every module
-``files``              the atomic writer and JSON conversion
 =====================  ================================================================
 """

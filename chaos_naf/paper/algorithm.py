@@ -26,7 +26,7 @@ from .network import NAFEnsemble
 from .noise import ou_paths
 from .region import BoxRegion
 from .task import Task, make_task
-from .validation import check_integer, resolve_device
+from ..base.validation import check_integer, resolve_device
 
 if TYPE_CHECKING:
     from .compiled import CompiledLearners

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .validation import check_integer, check_number, resolve_device
+from ..base.validation import check_integer, check_number, resolve_device
 
 __all__ = ["AlgorithmConfig", "ConfigError", "ENGINES", "MAX_HALF_WIDTH", "MAX_WORK", "check_work", "checked_init", "physical_memory_bytes"]
 
@@ -190,7 +190,7 @@ class AlgorithmConfig:
 
     device: str = "cpu"
     """torch device of the learners' networks: "cpu", or "cuda" (``cuda:i``) when torch sees that
-    GPU on this machine (checked by :func:`~chaos_naf.paper.validation.resolve_device`)."""
+    GPU on this machine (checked by :func:`~chaos_naf.base.validation.resolve_device`)."""
     engine: str = "compiled"
     """Not in the paper: what computes Algorithm 1. "compiled" (:mod:`chaos_naf.paper.compiled`: a
     whole behaviour and the greedy evaluation in numba, the learners on every core) for the maps

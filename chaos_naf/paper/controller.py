@@ -31,10 +31,10 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .files import to_jsonable, write_atomically
+from ..base.files import to_jsonable, write_atomically
 from .network import numpy_policy
 from .region import BoxRegion, CycleRegion
-from .validation import check_number
+from ..base.validation import check_number
 
 if TYPE_CHECKING:
     from .algorithm import TrainingResult
@@ -188,7 +188,7 @@ class Controller:
     @classmethod
     def from_training(cls, result: TrainingResult, i: int) -> "Controller":
         """Learner ``i`` of a :class:`~chaos_naf.trainer.TrainingResult` as a controller."""
-        from .. import __version__
+        from ..base.version import __version__
 
         n_learners = result.network.n_learners
         if not (isinstance(i, (int, np.integer)) and 0 <= i < n_learners):
@@ -279,7 +279,7 @@ class Controller:
             metadata = json.loads(payload["metadata_json"])
             if not isinstance(metadata, dict):
                 raise TypeError("metadata_json is not a JSON object")
-            region = _checked_region(metadata["region"])
+            region = checked_region(metadata["region"])
             mu_scale = check_number("mu_scale", metadata["mu_scale"], low=0, low_open=True)
         except (KeyError, TypeError, ValueError, RecursionError) as error:
             reason = " ".join(str(error).split())[:300]
@@ -325,9 +325,10 @@ def _is_cycle_region(region) -> bool:
     return isinstance(region, CycleRegion)
 
 
-def _checked_region(data):
-    """The region of a controller file: finite, the same dimension throughout, low <= centre <= high
-    (a periodic orbit's: finite points and half-width, boxes apart)."""
+def checked_region(data):
+    """A stored region (of a controller file, of a cached result) from its dict, checked: finite,
+    the same dimension throughout, low <= centre <= high (a periodic orbit's: finite points and
+    half-width, boxes apart); ValueError (or KeyError, TypeError) otherwise."""
     if isinstance(data, dict) and data.get("kind") == "cycle":
         return CycleRegion.from_dict(data)
     region = BoxRegion.from_dict(data)

@@ -26,7 +26,7 @@ given:
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import gymnasium
 import numpy as np
@@ -35,7 +35,7 @@ from gymnasium import spaces
 from .config import AlgorithmConfig as Config
 from .evaluation import random_starts
 from .task import Task, make_task
-from .validation import check_integer, check_real_vector
+from ..base.validation import check_integer, check_real_vector
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -44,16 +44,19 @@ __all__ = ["ControlledMapEnv", "GumowskiMiraEnv", "ENV_ID"]
 
 ENV_ID = "chaos_naf/GumowskiMira-v0"
 
-#: Tasks already estimated in this process, by config fingerprint (the estimate is deterministic).
-_TASKS: dict[str, Task] = {}
+#: Tasks already built in this process, by key (a build is deterministic), the most recent eight.
+_TASKS: dict = {}
 
 
-def _task_for(config: Config) -> Task:
-    key = config.fingerprint()
+def task_once(key: tuple, build: Callable[[], Any]) -> Any:
+    """``build()``, built once per process for each ``key`` (a tuple naming the builder and what
+    the build depends on); the eight most recent are kept. The environments' one task cache: this
+    module's, :func:`chaos_naf.ours.systems_registry.make_env`'s and
+    :func:`chaos_naf.ours.periodic.make_orbit_env`'s."""
     if key not in _TASKS:
         if len(_TASKS) >= 8:
             _TASKS.pop(next(iter(_TASKS)))
-        _TASKS[key] = make_task(config)
+        _TASKS[key] = build()
     return _TASKS[key]
 
 
@@ -177,4 +180,4 @@ class GumowskiMiraEnv(ControlledMapEnv):
     """
 
     def _default_task(self, config: Config) -> Task:
-        return _task_for(config)
+        return task_once(("make_task", config.fingerprint()), lambda: make_task(config))

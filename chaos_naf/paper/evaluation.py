@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 from .region import BoxRegion
 from .reward import QuadraticReward
 from .systems import ControlledMap, GumowskiMira
-from .validation import check_integer, check_positive, check_states, check_vector
+from ..base.validation import check_integer, check_positive, check_states, check_vector
 
 __all__ = ["ControlLaw", "SelectableControlLaw", "EnsembleAct", "GreedyPolicy", "greedy_inputs", "ClosedLoop", "closed_loop", "inputs_of",
            "as_input_columns", "closed_loop_metrics", "simulate", "random_starts", "grid_over_region", "true_fixed_points_or_none",

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, NamedTuple, Sequence
 import numpy as np
 import torch
 
-from .validation import resolve_device
+from ..base.validation import resolve_device
 
 if TYPE_CHECKING:
     from numpy.typing import DTypeLike

@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .validation import as_batch, check_finite
+from ..base.validation import as_batch, check_finite
 
 __all__ = ["ControlledMap", "CompiledForm", "GumowskiMira"]
 

@@ -3,12 +3,14 @@
 =====================  ================================================================
 module                 what
 =====================  ================================================================
-``cache``              the result cache of training runs and re-learning stages
-``memo``               the cache of other computations (evaluations, probes, SB3 learners)
+``store``              the one result store: keys, fingerprints, entries, damage, the log
+``cache``              training runs and re-learning stages through the store
+``memo``               other computations (evaluations, probes, SB3 learners) through the store
 ``evaluations``        cached closed-loop evaluations and fixed-point probes of controllers
 ``parallel``           the learners of a run split over processes (bitwise one process's result)
 ``progress_log``       one CSV row per learner and behaviour while a run trains
-``book``               the book's two 100-learner runs, defined once
+``book``               the book's two 100-learner runs, defined once, and its short mode
+``tables``             the chapters' held criterion, medians, rankings, affine fits and table cells
 ``ablation``           ablations of the bias-removal method
 ``outcomes``           the criteria (captures, precise) and intervals (t, Wilson), a summary's statistics
 ``publishing``         a run put into its folder safely: checks of DIR, the lock, the renames

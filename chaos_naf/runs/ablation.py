@@ -9,7 +9,7 @@ import numpy as np
 
 from ..ours.bias_removal import BiasRemovalResult, retrain_failures
 from ..ours.methods import Config
-from ..paper.validation import check_integer
+from ..base.validation import check_integer
 from .cache import cache_key, cached_train
 from .memo import computation, compute_all
 from .outcomes import (EXACT_DISTANCE, EXACT_INPUT, captures, exact, precise, precise_from_reference_start,
@@ -91,7 +91,7 @@ def variant_result(config: Config, seeds: Sequence[int], cache_dir: str | os.Pat
     method with the same settings (:func:`training_config`): that stage is trained (or read from
     the cache) under the ``paper`` config, so a variant and its twin without bias removal share one
     training, and the probes, bias removal and self-check of
-    :func:`~chaos_naf.improvement.retrain_failures` run on a copy. The result equals
+    :func:`~chaos_naf.ours.bias_removal.retrain_failures` run on a copy. The result equals
     ``train(config, seeds)``.
     """
     trained = training_config(config)

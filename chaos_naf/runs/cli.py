@@ -30,9 +30,9 @@ import numpy as np
 
 from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.config import ENGINES
-from ..paper.files import dumps_json
-from .publishing import RunFolderError, RunWriter, check_free_space, check_out_dir, check_path_text
-from .run_folder import load_controllers, path_inside, read_summary, run_size_estimate, train_into
+from ..base.files import dumps_json
+from .publishing import RunFolderError, check_path_text
+from .run_folder import TrainRequest, load_controllers, path_inside, read_summary, train_request
 
 __all__ = ["main", "build_parser"]
 
@@ -155,7 +155,7 @@ class _ConfigFlag(NamedTuple):
 
 
 #: Every field of ``Config`` the command line sets, in the order of ``--help``: the one list the
-#: parser and :func:`_config_from` read. ``--episodes/-M`` (``behaviours``) and the method are
+#: parser and :func:`_config_from` read. ``--behaviours/-M`` and the method are
 #: flags of their own, above.
 CONFIG_FLAGS = (
     _ConfigFlag("ou_sigma", "--sigma", _nonnegative, "SIGMA"),
@@ -216,14 +216,34 @@ def _plain_text(docstring: str) -> str:
     return text.rstrip(".").replace("%", "%%")
 
 
-def _default_text(field: str) -> str:
-    """`` (default V; method: W)``: the field's default and the methods that set it otherwise."""
+def _default_words(field: str) -> str:
+    """``V; method: W``: the field's default and the methods that set it otherwise."""
     def shown(value):
         return "none" if value is None else value
 
     methods = "".join(f"; {name}: {shown(values[field])}" for name, values in METHOD_SETTINGS.items()
                       if field in values)
-    return f" (default {shown(getattr(Config, field))}{methods})"
+    return f"{shown(getattr(Config, field))}{methods}"
+
+
+def _default_text(field: str) -> str:
+    """`` (default V; method: W)``, the end of a flag's help."""
+    return f" (default {_default_words(field)})"
+
+
+def config_flag_table() -> str:
+    """The README's table of the flags of ``train`` that set a field of ``Config``: each flag of
+    :data:`CONFIG_FLAGS` with its field, its default (and the methods that set it otherwise) and
+    its help, the first sentence of the field's docstring, as ``--help`` shows them."""
+    def cell(text) -> str:
+        return str(text).replace("%%", "%").replace("|", "\\|")
+
+    rows = ["| flag | `Config` field | default | what it sets |", "| --- | --- | --- | --- |"]
+    for flag in CONFIG_FLAGS:
+        name = flag.flag + (f" {flag.metavar}" if flag.metavar else "")
+        rows.append(f"| `{name}` | `{flag.field}` | {cell(_default_words(flag.field))} | "
+                    f"{cell(field_help().get(flag.field, flag.field))} |")
+    return "\n".join(rows) + "\n"
 
 
 def _add_config_flags(parser: argparse.ArgumentParser, group_name: str, title: str, *, seed_flag: str | None = None):
@@ -260,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Model-free control of chaos with continuous deep Q-learning "
                                             "(Ikemoto & Ushio): region estimation, training, evaluation, plots.",
                      parents=[_verbosity_options(_QUIET)])
-    from .. import __version__
+    from ..base.version import __version__
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     verbosity = _verbosity_options(_QUIET)
@@ -307,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                "given changes that setting.")
     train.add_argument("--learners", "-E", type=_positive_int, metavar="E",
                        help="number of learners E (default 1, or the recorded run's with --config)")
-    train.add_argument("--episodes", "-M", type=_positive_int, metavar="M",
+    train.add_argument("--behaviours", "-M", type=_positive_int, metavar="M",
                        help=f"behaviours M (default {Config.behaviours}, or the method's setting below)")
     train.add_argument("--seed", "-S", type=_nonnegative_int, metavar="S",
                        help="first seed S (default 0, or the recorded run's with --config)")
@@ -370,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--seed", type=_nonnegative_int, default=12345,
                       help="seed of the time response's start where the system has no reference start "
                            "(default 12345)")
+    _add_sweep_parser(commands)
     return parser
 
 
@@ -395,7 +416,6 @@ def _config_from(args, base: dict | None = None, recorded: dict | None = None, *
 def _recorded_run(path: Path) -> dict:
     """The summary.json that ``train --config`` repeats (a summary file or its run folder), checked
     for what a repeat needs: config, seeds, system."""
-    check_path_text(os.fspath(path), "--config")
     folder = path
     if path.is_file():
         if path.name != "summary.json":
@@ -432,8 +452,10 @@ def _train_setup(args):
     from the flags and the system's settings, or from the run recorded in ``--config`` with the
     flags given on top; ``build()`` estimates the region and returns ``(learner config, task)``."""
     from ..ours import systems_registry as registry
+    from ..ours.periodic import make_cycle_task
     from ..paper.task import make_task
 
+    summary = system = None
     if args.config is not None:
         summary = _recorded_run(args.config)
         recorded = summary["config"]
@@ -448,39 +470,32 @@ def _train_setup(args):
             if given is not None and given != was:
                 raise CliError(f"{flag} {given} differs from the recorded run's {was}; drop --config to train "
                                "another run")
-        config = _config_from(args, recorded=recorded, behaviours=args.episodes)
+        config = _config_from(args, recorded=recorded, behaviours=args.behaviours)
         try:
             system = registry.system_from_record(summary["system"])
         except (TypeError, ValueError) as error:
             raise CliError(f"--config: cannot rebuild the recorded system: {error}") from None
-
-        def build():
-            try:
-                if period > 1:
-                    return config, _cycle_task(system, config, period)
-                return config, make_task(config, system=system)
-            except ValueError as error:  # e.g. no state satisfied Eq. (2)
-                raise CliError(f"invalid configuration: {error}") from None
-
-        return config, build, _shown(spec.name, period), summary["seeds"]
-    name = args.system or "gumowski-mira"
-    spec = registry.resolve(name)
-    method = args.method or "paper"
-    period = args.period or 1
-    if period > 1 and args.units is not None:
-        raise CliError(f"--units {args.units} applies to a fixed point; with --period {period} the learner sees "
-                       "each orbit point's box in units of D")
-    plant_config = _config_from(args, base=_settings_of(spec, method, period), behaviours=args.episodes, method=method)
+    else:
+        spec = registry.resolve(args.system or "gumowski-mira")
+        method = args.method or "paper"
+        period = args.period or 1
+        if period > 1 and args.units is not None:
+            raise CliError(f"--units {args.units} applies to a fixed point; with --period {period} the learner "
+                           "sees each orbit point's box in units of D")
+        config = _config_from(args, base=_settings_of(spec, method, period), behaviours=args.behaviours,
+                              method=method)
 
     def build():
         try:
             if period > 1:
-                return plant_config, _cycle_task(spec.build(plant_config), plant_config, period)
-            return registry.build_task(name, plant_config, args.units)
+                return config, make_cycle_task(spec.build(config) if system is None else system, config, period)
+            if system is not None:
+                return config, make_task(config, system=system)
+            return registry.build_task(spec.name, config, args.units)
         except ValueError as error:  # e.g. no state satisfied Eq. (2)
             raise CliError(f"invalid configuration: {error}") from None
 
-    return plant_config, build, _shown(name, period), None
+    return config, build, _shown(spec.name, period), None if summary is None else summary["seeds"]
 
 
 def _settings_of(spec, method: str, period: int = 1) -> dict:
@@ -491,12 +506,6 @@ def _settings_of(spec, method: str, period: int = 1) -> dict:
 
         settings.update(ORBIT_SETTINGS.get((spec.name, period), {}))
     return settings
-
-
-def _cycle_task(system, config, period: int):
-    from ..ours.periodic import make_cycle_task
-
-    return make_cycle_task(system, config, period)
 
 
 def _shown(name: str, period: int) -> str:
@@ -591,67 +600,29 @@ def _estimate_orbit(args, spec) -> int:
     return 0
 
 
-def _tensorboard_checked(logdir: Path | None) -> None:
-    """Refuse ``--tensorboard LOGDIR`` before any work: the tensorboard package missing, or a
-    LOGDIR that is not a folder and cannot be one."""
-    if logdir is None:
-        return
-    check_path_text(os.fspath(logdir), "--tensorboard")
-    from .progress_log import tensorboard_missing
-
-    missing = tensorboard_missing()
-    if missing is not None:
-        raise CliError(f"--tensorboard needs the tensorboard package ({missing}): pip install tensorboard "
-                       "(or the extra: pip install chaos_naf[tensorboard])")
-    if os.path.lexists(logdir) and not logdir.is_dir():
-        raise CliError(f"--tensorboard {str(logdir)!r} exists and is not a folder")
-
-
-def _cmd_train(args) -> int:
-    out: Path = args.out
-    _tensorboard_checked(args.tensorboard)
-    config, build, system_name, recorded_seeds = _train_setup(args)
-    check_out_dir(out, args.overwrite)
-    _check_fits(config, args.learners or len(recorded_seeds or ()) or 1)
-    seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
-    check_free_space(out, run_size_estimate(config, len(seeds)))
-    run = RunWriter(out, overwrite=args.overwrite)
-    try:
-        with run:    # the lock beside DIR, then the temporary folder the run is made in
-            result, summary = _train_into(run, args, build, seeds, system_name)
-    except BaseException as error:
-        if run.kept is not None:     # named in the one line that main prints
-            error.kept_progress_log = run.kept
-        raise
-    if "progress.csv" not in summary["files"]:
-        LOGGER.warning("the progress log was removed while the run trained")
-    mean, ci99 = summary["mean"], summary["ci99"]
-    written = ["summary.json", "history.npz"] + (["progress.csv"] if "progress.csv" in summary["files"] else [])
-    print(f"wrote {', '.join(f'{out}/{name}' for name in written)} and {len(seeds)} controller(s) in "
-          f"{out}/controllers ({result.wall_time_s:.1f} s)")
-    lo_hi = ci99["capture_fraction"]
-    print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
-          + (f" (99% Wilson interval {lo_hi[0]:.3f}..{lo_hi[1]:.3f} over the learner-start pairs)" if lo_hi else "")
-          + f", final distance to the true {'fixed point' if summary.get('period', 1) == 1 else 'orbit'} "
-            f"{_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
-          + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
-    return 0
-
-
-def _train_into(run: RunWriter, args, build, seeds: list[int], system_name: str):
-    """Estimate the region, train with the progress log in the run's temporary folder, and publish
-    the run: ``(result, summary)``."""
-    from .progress_log import TensorBoardLog
-
-    config, task = build()
-    LOGGER.debug("config: %s", dumps_json(config.to_dict()))
-    hooks = []
+def _train_request(args) -> TrainRequest:
+    """``train``'s flags as one request (:class:`~chaos_naf.runs.run_folder.TrainRequest`), every
+    refusal of the flags themselves made here, in one line and before any work: the paths' text,
+    ``--tensorboard``, the config (of the flags, or of the run recorded in ``--config``), what its
+    arrays and steps need, and the seeds."""
+    for flag, path in (("--out", args.out), ("--config", args.config), ("--tensorboard", args.tensorboard)):
+        if path is not None:
+            check_path_text(os.fspath(path), flag)
     if args.tensorboard is not None:
-        try:
-            hooks.append(TensorBoardLog(args.tensorboard, seeds))
-        except OSError as error:
-            raise CliError(f"--tensorboard {str(args.tensorboard)!r}: cannot write there ({error})") from None
-        LOGGER.info("TensorBoard events in %s (tensorboard --logdir %s)", args.tensorboard, args.tensorboard)
+        from .progress_log import tensorboard_missing
+
+        missing = tensorboard_missing()
+        if missing is not None:
+            raise CliError(f"--tensorboard needs the tensorboard package ({missing}): pip install tensorboard "
+                           "(or the extra: pip install chaos_naf[tensorboard])")
+        if os.path.lexists(args.tensorboard) and not args.tensorboard.is_dir():
+            raise CliError(f"--tensorboard {str(args.tensorboard)!r} exists and is not a folder")
+    config, build, system_name, recorded_seeds = _train_setup(args)
+    try:    # what the arrays and steps need (Config.check_fits), before the seeds are made
+        config.check_fits(args.learners or len(recorded_seeds or ()) or 1, name="--learners")
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    seeds = _checked_seeds(_seeds_from(args, recorded_seeds))
 
     def started(path) -> None:
         print(f"training {len(seeds)} learner(s) of {config.method} on {system_name}, {config.behaviours} "
@@ -660,12 +631,28 @@ def _train_into(run: RunWriter, args, build, seeds: list[int], system_name: str)
     # the compiled engine on every core; the reference engine's torch on one CPU thread, with the greedy
     # evaluations beside the training on more than one core (the same numbers; the progress log then
     # follows one behind). The bar only where stderr is a terminal.
-    try:
-        return train_into(run, config, seeds, task, progress=not args.quiet and sys.stderr.isatty(), hooks=hooks,
-                          started=started)
-    finally:
-        for hook in hooks:
-            hook.close()
+    return TrainRequest(config, seeds, args.out, build, overwrite=args.overwrite,
+                        progress=not args.quiet and sys.stderr.isatty(), tensorboard=args.tensorboard,
+                        started=started)
+
+
+def _cmd_train(args) -> int:
+    out: Path = args.out
+    request = _train_request(args)
+    result, summary = train_request(request)
+    if "progress.csv" not in summary["files"]:
+        LOGGER.warning("the progress log was removed while the run trained")
+    mean, ci99 = summary["mean"], summary["ci99"]
+    written = ["summary.json", "history.npz"] + (["progress.csv"] if "progress.csv" in summary["files"] else [])
+    print(f"wrote {', '.join(f'{out}/{name}' for name in written)} and {len(request.seeds)} controller(s) in "
+          f"{out}/controllers ({result.wall_time_s:.1f} s)")
+    lo_hi = ci99["capture_fraction"]
+    print(f"mean over learners: capture fraction {_fmt(mean['capture_fraction'], '.3f')}"
+          + (f" (99% Wilson interval {lo_hi[0]:.3f}..{lo_hi[1]:.3f} over the learner-start pairs)" if lo_hi else "")
+          + f", final distance to the true {'fixed point' if summary.get('period', 1) == 1 else 'orbit'} "
+            f"{_fmt(mean['final_distance_to_true_fixed_point'], '.3g')}"
+          + f", steady |u| {_fmt(mean['steady_abs_u'], '.3g')}")
+    return 0
 
 
 def _cmd_evaluate(args) -> int:
@@ -754,7 +741,7 @@ def _cmd_plot(args) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..paper.files import write_atomically
+    from ..base.files import write_atomically
     from .plotting import book_style
 
     with matplotlib.rc_context():
@@ -779,7 +766,165 @@ def _cmd_plot(args) -> int:
     return 0
 
 
-COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
+# -------------------------------------------------------------------------------------------- sweep
+def _add_sweep_parser(commands) -> None:
+    """``chaos-naf sweep``: its parser (:mod:`chaos_naf.runs.sweep` trains and tabulates)."""
+    from ..ours.systems_registry import SYSTEMS, UNITS
+
+    fields = ", ".join(_sweep_fields())
+    sweep = commands.add_parser(
+        "sweep", help="train every point of a grid of settings (one run folder each) and tabulate them",
+        parents=[_verbosity_options(_QUIET)], formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Train E learners (seeds S..S+E-1) at every point of a grid of settings, each as "
+                    "'chaos-naf train' with those settings would (the same folder, bit for bit), into "
+                    "DIR/point-NAME (NAME: the point's values, e.g. ou_sigma=0.2,batch_size=32); then "
+                    "DIR/sweep.json, DIR/sweep.csv and DIR/sweep.md: per point the values, the learners and "
+                    "every metric of summary.json with its 99% interval (the capture share's: Wilson's). "
+                    "A point whose folder holds its complete run already is not trained again (run the same "
+                    "command to resume). The flags of train set what all points share.",
+        epilog=f"grid fields (--grid FIELD=V1,V2,...; values as the flag of the field takes them):\n  {fields}")
+    sweep.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
+                       help="a Config field and its values (repeat for more fields: every combination is a point)")
+    sweep.add_argument("--learners", "-E", type=_positive_int, metavar="E", help="learners per point (default 1)")
+    sweep.add_argument("--behaviours", "-M", type=_positive_int, metavar="M",
+                       help="behaviours M (default: the method's)")
+    sweep.add_argument("--seed", "-S", type=_nonnegative_int, metavar="S", help="first seed S (default 0)")
+    sweep.add_argument("--out", required=True, type=Path, metavar="DIR",
+                       help="the sweep's folder (missing, empty, or a sweep's folder to resume)")
+    sweep.add_argument("--overwrite", action="store_true",
+                       help="train again a point whose folder holds a run of other settings")
+    sweep.add_argument("--method", choices=list(METHODS), help="training method (default paper)")
+    sweep.add_argument("--system", type=_system_name,
+                       metavar="{" + ",".join([*SYSTEMS, "dysts:NAME"]) + "}",
+                       help="the plant, with the book's settings for it (default gumowski-mira)")
+    sweep.add_argument("--period", type=_positive_int, metavar="P", help="stabilise the period-P orbit")
+    sweep.add_argument("--units", choices=list(UNITS), help="the units the learner sees the plant in")
+    sweep.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                       help="points side by side in local processes (default 1: one after the other, each on "
+                            "every core)")
+    sweep.add_argument("--ray-address", metavar="ADDR",
+                       help="run the points as tasks of this Ray cluster instead (pip install chaos_naf[ray]; "
+                            "'local': a new instance on this machine, 'auto': a running cluster; DIR must be a "
+                            "folder every node sees)")
+    sweep.add_argument("--ray-cpus", type=_positive, default=1.0, metavar="C",
+                       help="CPUs a point's Ray task reserves (default 1)")
+    _add_config_flags(sweep, "learning", "learning (fixed for every point; a --grid field is not given here)")
+    _add_region_options(sweep, "--region-seed")
+
+
+def _sweep_fields() -> dict:
+    """Grid field → (the flag that sets it, its value type, its choices): ``behaviours``
+    (``--behaviours``) and every field of :data:`CONFIG_FLAGS`."""
+    fields = {"behaviours": ("--behaviours", _positive_int, None)}
+    for flag in CONFIG_FLAGS:
+        choices = ENGINES if flag.field == "engine" else None
+        fields[flag.field] = (flag.flag, flag.type, choices)
+    return fields
+
+
+def _parse_sweep_grid(texts: list[str]) -> dict:
+    """``--grid`` texts as field → values (parsed as their flags parse them), refused in one line."""
+    if not texts:
+        raise CliError("give at least one --grid FIELD=V1,V2,... (fields: " + ", ".join(_sweep_fields()) + ")")
+    fields = _sweep_fields()
+    grid = {}
+    for text in texts:
+        name, equals, values = text.partition("=")
+        name = name.strip()
+        if not equals:
+            raise CliError(f"--grid {text!r}: expected FIELD=V1,V2,...")
+        if name not in fields:
+            raise CliError(f"--grid {text!r}: unknown field {name!r}; a grid takes "
+                           + ", ".join(fields))
+        if name in grid:
+            raise CliError(f"--grid {name} is given twice; give all its values in one --grid {name}=V1,V2,...")
+        parts = [part.strip() for part in values.split(",")]
+        if not values.strip() or any(not part for part in parts):
+            raise CliError(f"--grid {text!r}: expected a comma-separated list of values for {name}")
+        _, parse, choices = fields[name]
+        parsed = []
+        for part in parts:
+            try:
+                value = parse(part)
+            except argparse.ArgumentTypeError as error:
+                raise CliError(f"--grid {name}={part}: {error}") from None
+            if choices is not None and value not in choices:
+                raise CliError(f"--grid {name}={part}: expected one of {', '.join(choices)}")
+            if value in parsed:
+                raise CliError(f"--grid {name}={part}: the value is given twice")
+            parsed.append(value)
+        grid[name] = parsed
+    return grid
+
+
+def _sweep_point_args(args, values: dict):
+    """The arguments of ``train`` for one point: ``args`` with the point's ``values`` set."""
+    point = argparse.Namespace(**vars(args))
+    point.config = None
+    for name, value in values.items():
+        setattr(point, name, value)
+    return point
+
+
+def _sweep_points(args, grid: dict) -> list:
+    """The points of ``grid`` with the flags of ``args``, each config built as ``train`` builds its
+    own (:func:`_train_setup`); a value the config refuses is named."""
+    from . import sweep
+
+    for name in grid:
+        given = getattr(args, name, _UNSET) not in (None, _UNSET)
+        if given:
+            flag = _sweep_fields()[name][0]
+            raise CliError(f"{flag} and --grid {name} are both given; give {name} in one of them")
+
+    def config_of(values: dict, where: str):
+        try:
+            return _train_setup(_sweep_point_args(args, values))[0]
+        except CliError as error:
+            raise CliError(f"{where}: {error}") from None
+
+    for name, values in grid.items():      # each value alone first, so that the line names it
+        for value in values:
+            config_of({name: value}, f"--grid {name}={sweep.value_text(value)}")
+    from ..ours.systems_registry import resolve
+
+    system = resolve(args.system or "gumowski-mira").name
+    return sweep.grid_points(grid, lambda name, values: sweep.SweepPoint(
+        name, values, config_of(values, f"point {name}"), system, args.units, args.period or 1))
+
+
+def _cmd_sweep(args) -> int:
+    from . import sweep
+
+    if args.ray_address is not None:
+        missing = sweep.ray_missing()
+        if missing is not None:
+            raise CliError(f"--ray-address needs the ray package ({missing}): pip install ray (or the extra: "
+                               "pip install chaos_naf[ray])")
+    grid = _parse_sweep_grid(args.grid)
+    points = _sweep_points(args, grid)
+    seeds = _checked_seeds(_seeds_from(args, None))
+    record = {"grid": {name: list(values) for name, values in grid.items()},
+              "method": args.method or "paper", "system": points[0].system, "units": args.units,
+              "period": args.period or 1}
+    print(f"sweep of {_counted(len(points), 'point')} of {_counted(len(seeds), 'learner')} into {args.out}",
+          flush=True)
+    rows = sweep.run_sweep(points, seeds, args.out, overwrite=args.overwrite, workers=args.workers,
+                     ray_address=args.ray_address, cpus_per_point=args.ray_cpus,
+                     progress=not args.quiet and sys.stderr.isatty(), record=record)
+    resumed = sum(row["resumed"] for row in rows)
+    print(sweep.markdown_table(rows), end="")
+    print(f"wrote {', '.join(str(Path(args.out) / name) for name in sweep.SWEEP_FILES)} "
+          f"({_counted(len(rows), 'point')}" + (f", {resumed} read from their folders" if resumed else "") + ")")
+    return 0
+
+
+def _counted(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot,
+            "sweep": _cmd_sweep}
 
 
 class _Terminated(KeyboardInterrupt):
@@ -934,18 +1079,9 @@ def _delivered(status: int, stdout: _Output, stderr: _Output) -> int:
     return 1
 
 
-def _check_fits(config: Config, n_learners: int) -> None:
-    """Refuse a run whose arrays cannot be allocated or whose steps would not end in reasonable
-    time (:meth:`Config.check_fits`), before anything is allocated."""
-    try:
-        config.check_fits(n_learners, name="--learners")
-    except ValueError as error:
-        raise CliError(str(error)) from None
-
-
 def _checked_seeds(seeds) -> list[int]:
     """The seeds of the run (from the flags or a recorded summary), refused unless distinct integers >= 0."""
-    from ..paper.validation import check_seeds
+    from ..base.validation import check_seeds
 
     try:
         return check_seeds(seeds)

@@ -6,7 +6,7 @@ execution (:mod:`chaos_naf.runs.memo`).
   same starts (the package's ``closed_loop`` on a :class:`~chaos_naf.ours.bank.ControllerBank`,
   summarised by ``closed_loop_metrics``), one ``.npz`` per group;
 * :func:`probe_fixed_points` — the bias-removal method's closed-loop fixed-point probe
-  (:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point`) of any policy ensemble with ``act``;
+  (:func:`~chaos_naf.ours.fixed_point_probe.closed_loop_fixed_point`) of any policy ensemble with ``act``;
 * :func:`cached_bank_over_starts`, :func:`cached_bank_loops` (many at once, on every core),
   :func:`cached_closed_loop` —
   :func:`~chaos_naf.ours.bank.bank_over_starts` and ``closed_loop`` (any of the package's
@@ -16,7 +16,7 @@ execution (:mod:`chaos_naf.runs.memo`).
 
 An evaluation's key hashes the controllers themselves (weights, bias, precision, region), the
 plant, the starts, the steps, the target and the settle settings; a probe's key the weights, the
-plant, the region and the probe settings; a bank loop's the pickled plant and controllers (their
+plant, the region and the probe settings; a bank loop's the plant and controllers (their code and
 whole state), the starts, the steps and every option; all of them this module's source besides
 what :mod:`~chaos_naf.runs.memo` always covers.
 """
@@ -33,12 +33,12 @@ import numpy as np
 import torch
 
 from ..ours.bank import ControllerBank, bank_over_starts
-from ..ours.bias_removal import FixedPointProbe, closed_loop_fixed_point
+from ..ours.fixed_point_probe import FixedPointProbe, closed_loop_fixed_point
 from ..paper.controller import Controller
 from ..paper.evaluation import ClosedLoop, closed_loop, closed_loop_metrics, random_starts, true_fixed_points_or_none
-from .memo import (array_digest, compute_all, computation, key_value, made_by_package, pickled_digest,
-                   system_description)
+from .memo import array_digest, compute_all, computation, key_value, made_by_package
 from .parallel import default_workers
+from .store import fingerprint
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -95,7 +95,7 @@ def evaluate_controllers(system: ControlledMap, groups: dict, starts: ArrayLike,
     target = np.asarray(target, dtype=float)
     computations = []
     for controllers in groups.values():
-        key = {"controllers": controllers_digest(controllers), "system": system_description(system),
+        key = {"controllers": controllers_digest(controllers), "system": fingerprint(system),
                "starts": array_digest([starts]), "steps": int(steps), "target": target.tolist(),
                "settle": [SETTLE_WINDOW, SETTLE_TOL]}
         compute = functools.partial(_evaluate, system, list(controllers), starts, steps, target)
@@ -122,7 +122,7 @@ PROBE_PIECE = 25
 
 def probe_fixed_points(networks: dict, task: Task, probe_config: Config, cache_dir: str | os.PathLike,
                        workers: int = 1) -> dict:
-    """:func:`~chaos_naf.ours.bias_removal.closed_loop_fixed_point` of every network of
+    """:func:`~chaos_naf.ours.fixed_point_probe.closed_loop_fixed_point` of every network of
     ``networks`` (name → an :class:`~chaos_naf.ours.sb3.SB3Actors` or a NAF's
     :class:`~chaos_naf.paper.network.NAFEnsemble`, each with ``of_learners``) with the probe
     settings of ``probe_config`` (the ``bias-removal`` method's: float64, tolerance 1e-13, three
@@ -140,7 +140,7 @@ def probe_fixed_points(networks: dict, task: Task, probe_config: Config, cache_d
             piece = network if len(rows) == network.n_learners else network.of_learners(rows)
             weights = [p.detach().cpu().numpy() if isinstance(p, torch.Tensor) else np.asarray(p) for p in piece.params]
             key = {"network": array_digest(weights + [np.asarray([piece.mu_scale])]),
-                   "system": system_description(task.system),
+                   "system": fingerprint(task.system),
                    "region": [list(task.region.low), list(task.region.high)], "probe": settings}
             pieces_of[name].append(len(computations))
             computations.append(computation("probe", key, functools.partial(_probe, task, piece, probe_config),
@@ -159,13 +159,13 @@ def cached_bank_over_starts(system: ControlledMap, controllers: Sequence, starts
     """:func:`~chaos_naf.ours.bank.bank_over_starts` ``(system, controllers, starts, steps,
     **options)``, stored as ``{cache_dir}/bank-loop-{key}.npz``: the same arrays, computed once.
 
-    The key is the sha256 of the pickled plant and controllers (every parameter and every piece of
-    state they hold; a stateful one as the loop's reset leaves it), the starts, the steps and the
-    options; an observation-noise generator (``rng``) enters by its state, and a stored result also
-    holds the state the loop left it in, which the generator is given on a read: the next draw is
-    the same, read or computed. A plant or controller of a class defined outside the package (a
-    notebook's own) has code no key covers: its loop is computed, never stored; so is every loop
-    with ``cache_dir=None``."""
+    The key holds the :func:`~chaos_naf.runs.store.fingerprint` of the plant and controllers
+    (their code, every parameter and every piece of state they hold; a stateful one as the loop's
+    reset leaves it), the starts, the steps and the options; an observation-noise generator
+    (``rng``) enters by its state, and a stored result also holds the state the loop left it in,
+    which the generator is given on a read: the next draw is the same, read or computed. A plant
+    or controller of a class defined outside the package (a notebook's own) is computed, never
+    stored; so is every loop with ``cache_dir=None``."""
     [arrays] = cached_bank_loops([dict(options, system=system, controllers=controllers, starts=starts, steps=steps)],
                                  cache_dir, workers=1)
     return arrays
@@ -224,7 +224,7 @@ def _stored_loops(kind: str, run, requests: list, cache_dir, required: tuple, wo
         plain = {k: v for k, v in options.items() if k != "rng"}
         # A stateful controller (delayed feedback) enters as the loop starts it: reset on the starts.
         as_started = [_reset_copy(c, starts) if c.stateful else c for c in controllers]
-        key = {"objects": pickled_digest((system, as_started)),
+        key = {"objects": fingerprint((system, as_started)),
                "starts": array_digest([starts]), "steps": int(steps), "options": plain,
                "rng": None if rng is None else rng.bit_generator.state}
 

@@ -1,57 +1,48 @@
 """Cached computations beyond training: results of the chapters (closed-loop evaluations, probes,
-SB3 learners) that a build computes once and every later execution (a warm build, nbval) reads.
+SB3 learners) that a build computes once and every later execution (a warm build, nbval) reads,
+through the result store (:mod:`chaos_naf.runs.store`).
 
-A :class:`Computation` is a function with no arguments that returns arrays, and the file its
-result is stored in. The file's name is ``{kind}-{key}.npz``, the key a sha256 (24 hex digits) of
+A :class:`Computation` is a function with no arguments that returns arrays, and the entry its
+result is stored in: ``{kind}-{key}.npz``, the key the store's
+(:func:`~chaos_naf.runs.store.entry_key`) of
 
 * ``key_data``, a JSON description of everything the result depends on besides code (the caller
-  makes it: digests of weights and starts from :func:`array_digest`, the system from
-  :func:`system_description`, sizes and settings);
-* the source, as imported, of every module of the method wings (``chaos_naf/paper``,
-  ``chaos_naf/ours``) and of the caller's ``sources`` (e.g. the module that defines the
-  computation), so that no result outlives a change to the code that made it;
-* the versions of Python, numpy, scipy, torch, gymnasium and stable-baselines3 (where installed),
-  and the machine's architecture.
+  makes it: digests of weights and starts from :func:`array_digest`, plants and controllers from
+  :func:`~chaos_naf.runs.store.fingerprint`, sizes and settings, through :func:`key_value`);
+* the source, as imported, of every module of the method wings (:data:`METHOD_SOURCES`) and of the
+  caller's ``sources`` (e.g. the module that defines the computation), so that no result outlives a
+  change to the code that made it; and the library versions of every key.
 
-:func:`compute_all` reads what is there, checks that every stored entry has the arrays its
-computation promises (a damaged, truncated or foreign file is computed again), computes the
-missing ones (in forked worker processes, dearest first, when asked; a result does not depend on
-the number of workers) and writes each atomically. Every read or computation is recorded in
-:data:`chaos_naf.runs.cache.CACHE_LOG`, so a chapter's :class:`~chaos_naf.runs.book.ChapterClock`
+:func:`compute_all` reads what is there, checks that every stored entry is whole (the store's
+checks) and has the arrays its computation promises (a damaged, truncated or foreign entry is
+computed again, with one :class:`~chaos_naf.runs.store.CacheWarning`), computes the missing ones
+(in forked worker processes, dearest first, when asked; a result does not depend on the number of
+workers) and writes each atomically. Every read or computation is recorded in
+:data:`chaos_naf.runs.store.CACHE_LOG`, so a chapter's :class:`~chaos_naf.runs.book.ChapterClock`
 counts it.
 """
 from __future__ import annotations
 
 import hashlib
-import json
 import multiprocessing
 import os
-import pickle
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, NamedTuple, Sequence
+from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from .. import __version__
-from ..paper.files import read_npz_entry
-from .cache import CACHE_LOG, store_entry
-from .provenance import library_versions, source_digest, wing_sources
+from ..base.files import to_jsonable
+from .provenance import source_digest, wing_sources
+from .store import CACHE_LOG, DamagedEntry, entry_key, read_stored, write_entry
 
-if TYPE_CHECKING:
-    from ..paper.systems import ControlledMap
+__all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest", "made_by_package",
+           "key_value"]
 
-__all__ = ["METHOD_SOURCES", "Computation", "computation", "compute_all", "array_digest",
-           "system_description", "made_by_package", "pickled_digest", "key_value"]
-
-#: The modules of both method wings (``chaos_naf/paper``, ``chaos_naf/ours``), package-relative:
-#: every key covers their source.
+#: The modules of the method wings (and the ground floor they stand on), package-relative: every
+#: key of a computation covers their source.
 METHOD_SOURCES = wing_sources()
-
-_METHOD_DIGEST = source_digest(METHOD_SOURCES)
-
-_VERSIONS = {"chaos_naf": __version__,
-             **library_versions(("numpy", "scipy", "torch", "numba", "llvmlite", "gymnasium", "stable-baselines3"))}
+source_digest(METHOD_SOURCES)   # read as imported: an edit made while this process runs does not enter its keys
 
 
 def array_digest(arrays: Iterable[np.ndarray]) -> str:
@@ -65,63 +56,48 @@ def array_digest(arrays: Iterable[np.ndarray]) -> str:
 
 
 def made_by_package(obj: object) -> bool:
-    """Whether ``obj`` is an instance of a class of this package, whose code every key covers (a
-    class defined elsewhere, e.g. in a notebook, has code no key covers: its results are not stored)."""
+    """Whether ``obj`` is an instance of a class of this package: the closed loops and region
+    estimates of the chapters are stored for those only (with an object of a class defined
+    elsewhere, e.g. in a notebook, they are computed, not stored)."""
     return type(obj).__module__.split(".")[0] == "chaos_naf"
-
-
-def pickled_digest(obj: object) -> str:
-    """sha256 of ``obj`` pickled: every parameter and every piece of state it holds."""
-    return hashlib.sha256(pickle.dumps(obj, protocol=4)).hexdigest()
 
 
 def key_value(value: Any) -> Any:
     """``value`` as JSON for a key: numpy arrays and scalars as lists and numbers, inf kept (as
-    JSON's Infinity), nested containers converted throughout."""
-    if isinstance(value, dict):
-        return {str(k): key_value(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [key_value(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return key_value(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def system_description(system: ControlledMap) -> dict:
-    """A plant in a key: its class and its parameters (its code is the method wings', in every key)."""
-    return {"class": f"{type(system).__module__}.{type(system).__qualname__}", "parameters": system.parameters()}
+    JSON's Infinity), nested containers converted throughout
+    (:func:`~chaos_naf.base.files.to_jsonable` with ``finite=False``)."""
+    return to_jsonable(value, finite=False)
 
 
 class Computation(NamedTuple):
-    """A computation and the file its arrays are stored in."""
+    """A computation and the entry its arrays are stored in."""
 
     path: Path
-    compute: Callable[[], dict]   #: no arguments; returns name → array
+    compute: Callable[[], dict]   #: no arguments; returns name → array (none named "meta")
     cost: float                   #: relative cost, to compute the dearest first
     required: tuple = ()          #: arrays a stored entry must have (else it is computed again)
     kind: str = ""                #: what it is, for the cache log
+    key: str = ""                 #: the entry's key, recorded in it
 
 
 def computation(kind: str, key_data: dict, compute: Callable[[], dict], cache_dir: str | os.PathLike, *,
                 cost: float = 1.0, required: Sequence[str] = (), sources: Sequence[str] = ()) -> Computation:
     """The :class:`Computation` stored as ``{cache_dir}/{kind}-{key}.npz`` (see the module's text
     for what the key covers; ``sources``: package modules beyond the method wings that it runs)."""
-    key = hashlib.sha256(json.dumps({"kind": kind, "data": key_data, "versions": _VERSIONS, "methods": _METHOD_DIGEST,
-                                     "sources": source_digest(tuple(sources))}, sort_keys=True).encode()).hexdigest()[:24]
-    return Computation(Path(cache_dir) / f"{kind}-{key}.npz", compute, float(cost), tuple(required), kind)
+    key = entry_key(kind, key_data, METHOD_SOURCES + tuple(sources))
+    return Computation(Path(cache_dir) / f"{kind}-{key}.npz", compute, float(cost), tuple(required), kind, key)
 
 
-def _read(path: Path, required: tuple) -> dict | None:
-    """The arrays of an entry, None when it is missing, damaged or lacks a required array."""
-    if not os.path.lexists(path):
-        return None
-    try:
-        arrays = read_npz_entry(path)   # None: not a regular file (a folder, a pipe): computed again
-    except Exception:   # noqa: BLE001 - damaged or truncated: computed again
-        return None
-    return arrays if arrays is not None and all(k in arrays for k in required) else None
+def _read(job: Computation) -> dict | None:
+    """The arrays of a computation's entry, None when it is missing, or damaged or lacks a required
+    array (then with one warning)."""
+    def load(meta: dict, arrays: dict) -> dict:
+        lacking = [name for name in job.required if name not in arrays]
+        if lacking:
+            raise DamagedEntry(f"it lacks the arrays {lacking}")
+        return arrays
+
+    return read_stored(job.path, job.key, load, "compute_all")[1]
 
 
 #: The computations a pool's forked workers run (they inherit it; nothing is pickled but the index).
@@ -144,12 +120,12 @@ def compute_all(computations: Sequence[Computation], workers: int = 1) -> list[t
     global _PENDING
     if not isinstance(workers, (int, np.integer)) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1; got {workers!r}")
-    found = [_read(c.path, c.required) for c in computations]
+    found = [_read(c) for c in computations]
     missing = sorted((i for i, arrays in enumerate(found) if arrays is None), key=lambda i: -computations[i].cost)
 
     def store(i: int, arrays: dict) -> None:   # at once: an interrupted run keeps what it finished
         found[i] = {k: np.asarray(v) for k, v in arrays.items()}
-        store_entry(found[i], computations[i].path)
+        write_entry(found[i], computations[i].path, computations[i].key)
 
     if len(missing) > 1 and workers > 1:
         _PENDING = [computations[i].compute for i in missing]

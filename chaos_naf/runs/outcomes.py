@@ -7,7 +7,7 @@ each defined once.
   summary reports (:func:`mean_and_interval`, :func:`share_and_interval` for shares of starts);
 * :data:`CAPTURE_SHARE`, :data:`PRECISION`, :func:`captures`, :func:`precise`, :func:`exact` — when
   a learner "captures" the state, when it is "precise" (1e-3) and "exact" (1e-9 with |u| < 1e-12):
-  the criteria of chapters 5 and 6 and the ablations.
+  the criteria of chapters 5 and 6 (the learned controller, bias removal) and the ablations.
 """
 from __future__ import annotations
 

@@ -36,7 +36,7 @@ from ..paper.algorithm import (Evaluations, Learners, TrainingResult, greedy_met
                                value_extremes)
 from ..paper.compiled import kernel_threads, resolve_engine
 from ..paper.task import Task, make_task
-from ..paper.validation import check_integer, check_seeds
+from ..base.validation import check_integer, check_seeds
 from .result_arrays import merge_arrays, result_from_arrays, result_to_arrays, split_arrays
 
 if TYPE_CHECKING:

@@ -1,11 +1,8 @@
-"""What made a stored result, as cache keys see it: the package's source and the libraries.
+"""What made a stored result, as the keys of the result store (:mod:`chaos_naf.runs.store`) see
+it: the package's source and the libraries.
 
-Both caches of the book use these, so that they cover code and libraries the same way: the trained
-learners (:mod:`chaos_naf.runs.cache`) and every other stored computation
-(:mod:`chaos_naf.runs.memo`).
-
-* :func:`wing_sources` names the modules of the method wings (``chaos_naf/paper``,
-  ``chaos_naf/ours``), package-relative;
+* :func:`wing_sources` names the modules of the ground floor and the method wings
+  (``chaos_naf/base``, ``chaos_naf/paper``, ``chaos_naf/ours``), package-relative;
 * :func:`source_digest` hashes the bytes of package modules, read once per process: the code that
   runs is the code that was imported, so an edit made while a process runs must not give its
   results the edited code's key;
@@ -29,21 +26,26 @@ PACKAGE = Path(__file__).resolve().parent.parent
 
 
 def wing_sources(excluding: Sequence[str] = ()) -> tuple[str, ...]:
-    """The modules of both method wings, package-relative (``paper/algorithm.py``, ...), sorted,
-    without those of ``excluding``."""
-    return tuple(sorted(name for wing in ("paper", "ours") for p in (PACKAGE / wing).glob("*.py")
+    """The modules of the ground floor and both method wings, package-relative
+    (``base/files.py``, ``paper/algorithm.py``, ...), sorted, without those of ``excluding``."""
+    return tuple(sorted(name for wing in ("base", "paper", "ours") for p in (PACKAGE / wing).glob("*.py")
                         if (name := p.relative_to(PACKAGE).as_posix()) not in excluding))
 
 
 @functools.lru_cache(maxsize=None)
 def source_digest(names: tuple[str, ...]) -> str:
     """sha256 over the names and bytes of the package modules ``names`` (package-relative paths),
-    in order, read once per process."""
+    in order, each module read once per process (the first digest that names it)."""
     digest = hashlib.sha256()
     for name in names:
         digest.update(name.encode())
-        digest.update((PACKAGE / name).read_bytes())
+        digest.update(_module_digest(name).encode())
     return digest.hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _module_digest(name: str) -> str:
+    return hashlib.sha256((PACKAGE / name).read_bytes()).hexdigest()
 
 
 def library_versions(libraries: Sequence[str]) -> dict:

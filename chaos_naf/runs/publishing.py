@@ -48,7 +48,7 @@ import time
 from pathlib import Path, PurePosixPath
 from typing import Callable, Iterator
 
-from ..paper.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, read_regular_file
+from ..base.files import OWNER_TAG, dumps_json, host_name, owner_is_gone, owner_tag, read_regular_file
 
 __all__ = ["RunFolderError", "RunWriter", "check_out_dir", "check_path_text", "check_free_space", "foreign_content",
            "recorded_files", "remove_stale_temporaries", "SUMMARY_FORMAT", "MAX_SUMMARY_BYTES", "LOCK_FORMAT",

@@ -21,7 +21,7 @@ import numpy as np
 from ..ours.methods import Config
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
-from ..paper.files import dumps_json
+from ..base.files import dumps_json
 from .outcomes import aggregate
 from .publishing import RunFolderError
 from .run_folder import check_controllers_fit, check_evaluation_fits, load_controllers, read_summary, run_system_record
@@ -139,8 +139,8 @@ def evaluate(run: str | os.PathLike | TrainingResult, starts: int = 16, seed: in
     a periodic orbit the distances are to its nearest point), ``learners`` (one object per controller), ``mean``, ``ci99`` and ``n_finite``
     over the controllers (:data:`EVALUATION_KEYS`). The defaults are the command's. A folder that is
     not a valid run is refused with a one-line :class:`RunFolderError` (a ``ValueError``)."""
+    from ..base.validation import check_integer
     from ..paper.evaluation import random_starts
-    from ..paper.validation import check_integer
 
     starts = check_integer("starts", starts, 1)
     seed = check_integer("seed", seed, 0)
@@ -231,8 +231,8 @@ def run_figures(run: OpenRun, *, learner: int = 0, steps: int | None = None, gri
     ``grid`` × ``grid`` grid of starts in D. ``steps``: the closed loops' length (None: the
     training's K). A map of more than two states, or a periodic orbit's controller, gets no control
     and capture maps (a note is logged). The caller closes the figures."""
+    from ..base.validation import check_integer
     from ..paper.evaluation import random_starts, simulate
-    from ..paper.validation import check_integer
     from . import plotting
 
     learner = check_integer("learner", learner, 0)

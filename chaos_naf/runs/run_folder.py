@@ -14,7 +14,9 @@ A run is made in a temporary sibling and renamed into place at the end (:func:`t
 trains and writes a folder as ``chaos-naf train`` does, progress log included; :func:`write_run`
 for a result trained before, which has no progress log), so an interrupted run leaves no
 half-written folder. :class:`RunFolderError`
-(a ``ValueError``) reports a problem with a folder in one line.
+(a ``ValueError``) reports a problem with a folder in one line. ``chaos-naf train`` hands its
+flags, read and checked, to :func:`train_request` as one :class:`TrainRequest`: the checks of
+``--out`` and of the free space, the training and the publishing are done there.
 
 How a run reaches its folder (the lock, the temporary sibling, the checks of ``--out``, what is
 kept when a run ends early) is :mod:`chaos_naf.runs.publishing`.
@@ -23,21 +25,22 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import re
 import shutil
 from pathlib import Path, PurePath
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from .. import __version__
+from ..base.version import __version__
 from ..paper.algorithm import TrainingResult
 from ..paper.controller import Controller
-from ..paper.files import dumps_json, write_text_atomically
+from ..base.files import dumps_json, write_text_atomically
 from .outcomes import aggregate, mean_and_interval
-from .publishing import (MAX_SUMMARY_BYTES, SUMMARY_FORMAT, RunFolderError, RunWriter, check_path_text, tree,
-                         keep_beside)
+from .publishing import (MAX_SUMMARY_BYTES, SUMMARY_FORMAT, RunFolderError, RunWriter, check_free_space,
+                         check_out_dir, check_path_text, tree, keep_beside)
 
 if TYPE_CHECKING:
     from ..ours.methods import Config
@@ -46,9 +49,13 @@ if TYPE_CHECKING:
     from ..paper.systems import ControlledMap
     from ..paper.task import Task
 
-__all__ = ["RunFolderError", "FINAL_METRICS", "write_run", "train_run", "train_into", "publish_result", "read_summary", "learner_rows",
+__all__ = ["RunFolderError", "FINAL_METRICS", "TrainRequest", "train_request", "write_run", "train_run", "train_into",
+           "publish_result", "read_summary", "learner_rows",
            "path_inside", "load_controllers", "check_evaluation_fits", "check_consistent", "run_system_record",
            "run_size_estimate", "check_controllers_fit", "SHARED_RECORDS"]
+
+#: The package's diagnostics (:data:`chaos_naf.runs.cli.LOGGER`).
+_LOGGER = logging.getLogger("chaos_naf")
 
 #: Final metrics of each learner that summary.json aggregates (mean and 99% interval).
 FINAL_METRICS = ("capture_fraction", "mean_reward", "final_distance_to_true_fixed_point",
@@ -131,7 +138,7 @@ def write_run(result: TrainingResult, out: str | os.PathLike, *, overwrite: bool
     :class:`~chaos_naf.runs.progress_log.CsvProgressLog` wrote while ``result`` trained, copied in
     as ``progress.csv`` (a regular file, read without following a link), so that the folder holds
     what ``chaos-naf train`` writes (:func:`train_run` does both at once). Returns the summary."""
-    from ..paper.files import read_regular_file
+    from ..base.files import read_regular_file
 
     data = None
     if progress_log is not None:
@@ -156,6 +163,62 @@ def train_run(config: Config, seeds: Sequence[int], out: str | os.PathLike, *, t
     task = make_task(config) if task is None else task
     with RunWriter(out, overwrite=overwrite) as run:
         return train_into(run, config, seeds, task, progress=progress, hooks=hooks)[1]
+
+
+class TrainRequest(NamedTuple):
+    """One ``chaos-naf train``, its flags read and checked: ``config`` (plant units) trained for
+    ``seeds`` into the run folder ``out`` (an existing run replaced when ``overwrite``);
+    ``build()`` estimates the region and returns ``(learner config, task)``; ``progress``: the
+    progress bar; ``tensorboard``: a LOGDIR that also gets the progress log's records
+    (:class:`~chaos_naf.runs.progress_log.TensorBoardLog`); ``started(path)`` is called once the
+    progress log exists, before training."""
+
+    config: Config
+    seeds: list[int]
+    out: Path
+    build: Callable[[], tuple]
+    overwrite: bool = False
+    progress: bool = False
+    tensorboard: Path | None = None
+    started: Callable[[Path], object] | None = None
+
+
+def train_request(request: TrainRequest) -> tuple:
+    """Do what ``request`` asks (what ``chaos-naf train`` does): refuse, before any work, an
+    output folder that cannot take the run (:func:`check_out_dir`) or whose filesystem has no room
+    for it (:func:`check_free_space`); then, holding the lock, estimate the region
+    (``request.build()``), train with the progress log in the run's temporary folder and publish the
+    run (:func:`train_into`): ``(result, summary)``. A run that ends early keeps its progress log
+    and names it on the error (``kept_progress_log``)."""
+    from .progress_log import TensorBoardLog
+
+    size = run_size_estimate(request.config, len(request.seeds))
+    out = check_out_dir(request.out, request.overwrite)
+    check_free_space(out, size)
+    run = RunWriter(out, overwrite=request.overwrite)
+    try:
+        with run:    # the lock beside OUT, then the temporary folder the run is made in
+            config, task = request.build()
+            _LOGGER.debug("config: %s", dumps_json(config.to_dict()))
+            hooks = []
+            if request.tensorboard is not None:
+                try:
+                    hooks.append(TensorBoardLog(request.tensorboard, request.seeds))
+                except OSError as error:
+                    raise RunFolderError(f"--tensorboard {str(request.tensorboard)!r}: cannot write there "
+                                         f"({error})") from None
+                _LOGGER.info("TensorBoard events in %s (tensorboard --logdir %s)", request.tensorboard,
+                             request.tensorboard)
+            try:
+                return train_into(run, config, request.seeds, task, progress=request.progress, hooks=hooks,
+                                  started=request.started)
+            finally:
+                for hook in hooks:
+                    hook.close()
+    except BaseException as error:
+        if run.kept is not None:     # named in the one line of the command
+            error.kept_progress_log = run.kept
+        raise
 
 
 def train_into(run: RunWriter, config: Config, seeds: Sequence[int], task: Task, *, progress: bool = False,
@@ -229,7 +292,7 @@ def _write_folder(result, config, seeds, folder: Path) -> dict:
         "config": config.to_dict(),
         "seeds": seeds,
         "n_learners": len(seeds),
-        "episodes": config.behaviours,
+        "behaviours": config.behaviours,
         "wall_time_s": float(result.wall_time_s),
         "history": "history.npz",
         "learners": rows,
@@ -267,7 +330,8 @@ def read_summary(folder: str | os.PathLike) -> dict:
     """The ``summary.json`` of a run folder, checked for what ``evaluate`` needs: a JSON object
     (at most :data:`MAX_SUMMARY_BYTES`, inside the folder) with a non-empty list of learners, each
     naming its controller file by a relative path, and a ``config`` and ``system`` that are
-    objects when present."""
+    objects when present. The number of behaviours is ``behaviours`` (older summaries wrote it as
+    ``episodes``, read as ``behaviours``)."""
     check_path_text(os.fspath(folder), "DIR")
     folder = Path(folder)
     if not folder.is_dir():
@@ -296,6 +360,8 @@ def read_summary(folder: str | os.PathLike) -> dict:
         system = summary.get("system") or {}
         if system.get("parameters") is not None and not isinstance(system["parameters"], dict):
             raise ValueError("the system's 'parameters' are not an object")
+        if "episodes" in summary and "behaviours" not in summary:   # the key of the first summaries
+            summary["behaviours"] = summary.pop("episodes")
     except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
         reason = " ".join(str(error).split())[:300]
         raise RunFolderError(f"{str(path)!r} is not a valid training summary ({reason})") from None
@@ -378,7 +444,7 @@ def load_controllers(folder: str | os.PathLike, summary: dict) -> list:
     reward weights, and the summary checked against the files (:func:`check_consistent`).
     One-line :class:`RunFolderError` otherwise."""
     from ..paper.controller import ControllerFileError
-    from ..paper.validation import check_number
+    from ..base.validation import check_number
 
     loaded = []
     for row in summary["learners"]:

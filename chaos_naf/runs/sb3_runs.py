@@ -23,8 +23,9 @@ from typing import TYPE_CHECKING, NamedTuple, Sequence
 import numpy as np
 
 from ..ours.sb3 import SB3Actors, sb3_settings, train_learner
-from .memo import compute_all, computation, system_description
+from .memo import compute_all, computation
 from .outcomes import captures, exact, precise, share_confidence_interval
+from .store import fingerprint
 
 if TYPE_CHECKING:
     from ..paper.config import AlgorithmConfig
@@ -70,7 +71,7 @@ def learner_computation(row: Row, seed: int, config: AlgorithmConfig, task: Task
                         cache_dir: str | os.PathLike) -> Computation:
     """The cached computation of one SB3 learner of ``row`` with ``seed``."""
     key = {"algorithm": row.algorithm, "settings": row.settings, "config": config.fingerprint(),
-           "system": system_description(task.system), "region": [list(task.region.low), list(task.region.high)],
+           "system": fingerprint(task.system), "region": [list(task.region.low), list(task.region.high)],
            "sb3": repr(sb3_settings(row.algorithm, row.settings, config)), "seed": int(seed),
            "transitions": int(row.transitions), "checkpoints": int(row.checkpoints)}
     compute = functools.partial(_train, row.algorithm, row.settings, config, task, int(seed), int(row.transitions),

@@ -117,22 +117,26 @@ def write_npz_atomically(arrays: dict, path: str | os.PathLike) -> Path:
     return write_atomically(path, lambda stream: np.savez(stream, **arrays), suffix=".npz.tmp")
 
 
-def to_jsonable(value: Any) -> Any:
-    """``value`` with numpy arrays and scalars turned into lists and numbers, and NaN/inf into None
-    (so that ``json.dumps(..., allow_nan=False)`` writes valid JSON)."""
+def to_jsonable(value: Any, finite: bool = True) -> Any:
+    """``value`` with numpy arrays and scalars turned into lists and numbers, nested containers
+    converted throughout, and NaN/inf into None (so that ``json.dumps(..., allow_nan=False)``
+    writes valid JSON); with ``finite=False`` NaN and inf are kept (JSON's NaN and Infinity, as in
+    the keys of the result store)."""
     if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
+        return {str(k): to_jsonable(v, finite) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
+        return [to_jsonable(v, finite) for v in value]
     if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
+        return to_jsonable(value.tolist(), finite)
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
         return int(value)
     if isinstance(value, (float, np.floating)):
         value = float(value)
-        return value if math.isfinite(value) else None
+        return value if math.isfinite(value) or not finite else None
+    if isinstance(value, np.generic):
+        return value.item()
     return value
 
 
