@@ -6,6 +6,8 @@ Subcommands:
 * ``train``     — Algorithm 1 for E learners; writes history.npz, controllers/ and summary.json.
 * ``evaluate``  — load the controllers of a training folder and run them greedily.
 * ``plot``      — draw a training folder's figures (learning curve, time response, input over D', capture map).
+* ``sweep``     — train every point of a grid of Config fields as ``train`` would, one folder each, and
+  tabulate them with their intervals (:mod:`chaos_naf.runs.sweep`; local processes or a Ray cluster).
 
 A bad flag or value exits with status 2 and one line ``chaos-naf: error: ...`` on stderr. Results go
 to stdout; diagnostics go through the ``chaos_naf`` logger to stderr as ``chaos-naf: ...`` lines:

@@ -28,14 +28,16 @@ EXACT_DISTANCE = 1e-9
 EXACT_INPUT = 1e-12
 
 
-def study_key(system: str, period: int, method: str, seeds: Sequence[int], starts: int) -> dict:
-    config = periodic.default_config(system, period, method)
+def study_key(system: str, period: int, method: str, seeds: Sequence[int], starts: int,
+              overrides: dict | None = None) -> dict:
+    config = periodic.default_config(system, period, method, **(overrides or {}))
     return {"system": system, "period": int(period), "method": method, "seeds": [int(s) for s in seeds],
             "starts": int(starts), "config": config.fingerprint()}
 
 
-def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts: int) -> dict:
-    result = periodic.train_orbit(system, period, method, seeds=seeds)
+def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts: int,
+             overrides: dict | None = None) -> dict:
+    result = periodic.train_orbit(system, period, method, seeds=seeds, **(overrides or {}))
     task, config = result.task, result.config
     plant, region = task.system, task.region
     truth = periodic.true_orbit(plant, region.points)
@@ -94,31 +96,34 @@ def _compute(system: str, period: int, method: str, seeds: Sequence[int], starts
             "wall_time_s": np.array(result.wall_time_s)}
 
 
-def _job(system: str, period: int, method: str, seeds: list, starts: int, cache_dir):
+def _job(system: str, period: int, method: str, seeds: list, starts: int, cache_dir, overrides: dict | None = None):
     resolve(system)
-    return computation("periodic-orbit", study_key(system, period, method, seeds, starts),
-                       lambda: _compute(system, period, method, seeds, starts), cache_dir,
+    return computation("periodic-orbit", study_key(system, period, method, seeds, starts, overrides),
+                       lambda: _compute(system, period, method, seeds, starts, overrides), cache_dir,
                        required=("captured", "distance", "abs_u", "truth", "capture_outcome"), sources=("runs/periodic_study.py",))
 
 
 def orbit_study(system: str, period: int, method: str, seeds: Sequence[int], starts: int = 64,
-                cache_dir: str | os.PathLike = "_cache") -> dict:
+                cache_dir: str | os.PathLike = "_cache", overrides: dict | None = None) -> dict:
     """Train ``method`` on the period-``period`` orbit of ``system`` for ``seeds`` (the book's
-    settings) and measure every learner from ``starts`` random starts: arrays (see :func:`_compute`),
-    computed once and read from ``cache_dir`` afterwards."""
-    (arrays, _), = compute_all([_job(system, period, method, [int(s) for s in seeds], starts, cache_dir)])
+    settings, ``overrides`` changing single Config fields) and measure every learner from ``starts``
+    random starts: arrays (see :func:`_compute`), computed once and read from ``cache_dir``
+    afterwards."""
+    (arrays, _), = compute_all([_job(system, period, method, [int(s) for s in seeds], starts, cache_dir,
+                                     overrides)])
     return arrays
 
 
 def orbit_studies(cases: Sequence[tuple], seeds: Sequence[int], starts: int = 64,
                   cache_dir: str | os.PathLike = "_cache",
-                  workers: int | None = None) -> dict:
-    """:func:`orbit_study` of every ``(system, period, method)`` of ``cases``, those not stored yet
-    computed side by side in ``workers`` processes (None: every core; each study on one core, so
-    the same numbers as one by one). Returns the arrays by case."""
+                  workers: int | None = None, overrides: dict | None = None) -> dict:
+    """:func:`orbit_study` of every ``(system, period, method)`` of ``cases`` (``overrides``
+    changing single Config fields of every one, e.g. the short run's fewer behaviours), those not
+    stored yet computed side by side in ``workers`` processes (None: every core; each study on one
+    core, so the same numbers as one by one). Returns the arrays by case."""
     from .parallel import default_workers
 
     seeds = [int(s) for s in seeds]
-    jobs = [_job(system, period, method, seeds, starts, cache_dir) for system, period, method in cases]
+    jobs = [_job(system, period, method, seeds, starts, cache_dir, overrides) for system, period, method in cases]
     done = compute_all(jobs, workers=default_workers() if workers is None else workers)
     return {tuple(case): arrays for case, (arrays, _) in zip(cases, done)}
