@@ -120,7 +120,7 @@ def test_every_term_is_in_the_glossary(path):
         text = path.read_text(encoding="utf-8")
     else:
         text = "\n".join(_text(c) for c in _cells(path))
-    used = {re.sub(r".*<(.+)>$", r"\1", role).strip().lower() for role in TERM_ROLE.findall(text)}
+    used = {re.sub(r".*<(.+)>$", r"\1", " ".join(role.split())).strip().lower() for role in TERM_ROLE.findall(text)}
     assert used <= terms, f"not in the glossary: {sorted(used - terms)}"
 
 

@@ -72,7 +72,7 @@ def test_what_we_found_pastes_from_its_chapter(tmp_path):
     path = tmp_path / "04_x.ipynb"
     path.write_text(json.dumps({"cells": cells}), encoding="utf-8")
     assert book.what_we_found(path) == ("- {glue:text}`04_x.ipynb::n_held:s` of {glue:text}`04_x.ipynb::n:d` learners, "
-                                        "{glue:md}`04_x.ipynb::table:myst`.")
+                                        "{glue}`04_x.ipynb::table`.")
     path.write_text(json.dumps({"cells": cells[:1]}), encoding="utf-8")
     with pytest.raises(LookupError, match="What we found"):
         book.what_we_found(path)

@@ -100,7 +100,7 @@ def cached_estimate(system: ControlledMap, cache_dir: str | os.PathLike = "_cach
 
 
 #: A glue role of MyST-NB in a chapter's text: its kind (text, md, ...), key and format.
-_GLUE_ROLE = re.compile(r"\{glue:(?P<kind>[a-z]*)\}`(?P<key>[^`:]+)(?::(?P<format>[^`]*))?`")
+_GLUE_ROLE = re.compile(r"\{glue(?::(?P<kind>[a-z]*))?\}`(?P<key>[^`:]+)(?::(?P<format>[^`]*))?`")
 
 
 def what_we_found(notebook: str | os.PathLike) -> str:
@@ -121,9 +121,12 @@ def what_we_found(notebook: str | os.PathLike) -> str:
 
 
 def _pasted_from(notebook: str, role: re.Match) -> str:
+    """The role pasting the same glue from ``notebook``: MyST-NB pastes from another document with
+    ``{glue:text}`` (which then needs a format) and ``{glue}`` (its Markdown, for ``{glue:md}``)."""
     kind, key, form = role.group("kind"), role.group("key"), role.group("format")
-    form = form or {"text": "s", "md": "myst"}.get(kind, "")
-    return f"{{glue:{kind}}}`{notebook}::{key}" + (f":{form}`" if form else "`")
+    if kind == "text":
+        return f"{{glue:text}}`{notebook}::{key}:{form or 's'}`"
+    return f"{{glue}}`{notebook}::{key}`"
 
 
 #: How the cache log's kinds read in a chapter's summary (singular, plural).

@@ -10,6 +10,8 @@ The closed loops of :func:`~chaos_naf.ours.bank.bank_over_starts` and
 * :func:`median_where` — a median over the starts a mask selects (NaN where none is);
 * :func:`ranked` — members from best to worst;
 * :func:`affine_fit` — the least-squares affine fit u ≈ c + wᵀs of a learned input over D′;
+* :func:`config_starts`, :func:`learner_loops` — the starts a configuration's behaviours start
+  from, and each trained learner's greedy loop from them (the chapters' exercises);
 * :func:`number_cell`, :func:`interval_cell`, :func:`markdown_table` — how a table shows them.
 """
 from __future__ import annotations
@@ -21,10 +23,14 @@ import numpy as np
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
+    from ..paper.algorithm import TrainingResult
+    from ..paper.config import AlgorithmConfig
+    from ..paper.evaluation import ClosedLoop
     from ..paper.region import BoxRegion
+    from ..paper.systems import ControlledMap
 
 __all__ = ["HOLD_MOVE", "held", "median_where", "median_held_error", "ranked", "AffineFit", "affine_fit",
-           "number_cell", "interval_cell", "markdown_table"]
+           "config_starts", "learner_loops", "number_cell", "interval_cell", "markdown_table"]
 
 #: A start is held when its loop's last step is shorter than this (and it ends inside D).
 HOLD_MOVE = 1e-6
@@ -81,6 +87,29 @@ def affine_fit(policy, grid: ArrayLike) -> AffineFit:
     residual = u - design @ coefficients
     r_squared = 1 - residual.var() / u.var() if u.var() > 0 else float("nan")
     return AffineFit(coefficients, float(r_squared), float(np.abs(residual).max()))
+
+
+def config_starts(plant: ControlledMap, config: AlgorithmConfig, count: int, seed: int) -> np.ndarray:
+    """``count`` starts on the attractor of ``plant``, (count, n), drawn as ``config``'s
+    behaviours start (its box ``init_low``–``init_high`` and ``start_burn_in`` uncontrolled steps)
+    from ``numpy.random.default_rng(seed)``."""
+    from ..paper.evaluation import random_starts
+
+    return random_starts(plant, [np.random.default_rng(seed)], count, config.init_low, config.init_high,
+                         config.start_burn_in)[0]
+
+
+def learner_loops(plant: ControlledMap, result: TrainingResult, starts: ArrayLike, steps: int,
+                  target: ArrayLike | None = None) -> list[ClosedLoop]:
+    """Each learner of ``result`` as its controller file would hold it
+    (:meth:`~chaos_naf.paper.controller.Controller.from_training`), in its greedy closed loop on
+    ``plant`` from ``starts`` for ``steps`` steps (``target``: the point ``final_error`` is
+    measured to): one :class:`~chaos_naf.paper.evaluation.ClosedLoop` per learner."""
+    from ..paper.controller import Controller
+    from ..paper.evaluation import closed_loop
+
+    return [closed_loop(plant, Controller.from_training(result, i), starts, steps, target=target)
+            for i in range(len(result.seeds))]
 
 
 def number_cell(value: float, fmt: str = ".3f") -> str:
