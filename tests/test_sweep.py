@@ -139,6 +139,15 @@ def test_folder_that_is_no_sweep_is_refused(tmp_path, capsys):
     assert "point ou_sigma=0.2" in _error_line(capsys)
 
 
+def test_a_table_the_user_wrote_is_never_replaced(tmp_path, capsys):
+    out = tmp_path / "grid"
+    out.mkdir()
+    (out / "sweep.csv").write_text("my own numbers\n")          # no sweep.json a sweep wrote beside it
+    assert cli.main(["sweep", "--grid", "ou_sigma=0.2", *TINY, "--out", str(out)]) == 2
+    assert "sweep.csv" in _error_line(capsys)
+    assert sorted(os.listdir(out)) == ["sweep.csv"] and (out / "sweep.csv").read_text() == "my own numbers\n"
+
+
 def test_ray_address_without_ray_is_refused(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sweep, "ray_missing", lambda: "No module named 'ray'")
     out = tmp_path / "grid"

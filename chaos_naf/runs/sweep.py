@@ -181,9 +181,13 @@ def _check_out(out: Path) -> None:
         return
     if out.is_symlink() or not out.is_dir():
         raise RunFolderError(f"--out {str(out)!r} exists and is not a folder")
-    for entry in sorted(os.listdir(out)):
+    entries = sorted(os.listdir(out))
+    if any(entry in SWEEP_FILES for entry in entries) and not _is_sweep_record(out / "sweep.json"):
+        raise RunFolderError(f"--out {str(out)!r} holds {', '.join(e for e in entries if e in SWEEP_FILES)} "
+                             "but no sweep.json a sweep wrote; choose another --out")
+    for entry in entries:
         plain = entry.lstrip(".")
-        if entry in SWEEP_FILES and (out / entry).is_file():
+        if entry in SWEEP_FILES and (out / entry).is_file() and not (out / entry).is_symlink():
             continue
         if entry.startswith(POINT_PREFIX) and (out / entry).is_dir() and not (out / entry).is_symlink():
             continue
@@ -191,6 +195,19 @@ def _check_out(out: Path) -> None:
             continue
         raise RunFolderError(f"--out {str(out)!r} holds {entry!r}, which no sweep wrote; a sweep folder holds "
                              f"only point-NAME run folders and {', '.join(SWEEP_FILES)}: choose another --out")
+
+
+def _is_sweep_record(path: Path) -> bool:
+    """Whether ``path`` is a regular file holding the JSON record :func:`write_tables` writes."""
+    import json
+
+    from ..base.files import read_regular_file
+
+    data = read_regular_file(path, 1 << 26)
+    try:
+        return data is not None and json.loads(data.decode("utf-8")).get("format") == SWEEP_FORMAT
+    except (ValueError, AttributeError):
+        return False
 
 
 def _plan(points: Sequence[SweepPoint], seeds: list[int], out: Path, overwrite: bool) -> tuple[list, dict]:
@@ -440,7 +457,8 @@ def write_tables(out: Path, rows: list[dict], seeds: list[int], record: dict) ->
             "seeds": seeds, "n_points": len(rows), "points": rows}
     write_text_atomically(out / "sweep.json", dumps_json(data, indent=2) + "\n")
     write_text_atomically(out / "sweep.csv", _csv_text(rows))
-    write_text_atomically(out / "sweep.md", f"{len(rows)} point(s), seeds {seeds[0]}..{seeds[-1]}; mean over "
+    points = f"{len(rows)} point" + ("" if len(rows) == 1 else "s")
+    write_text_atomically(out / "sweep.md", f"{points}, seeds {seeds[0]}..{seeds[-1]}; mean over "
                                             f"learners with its 99 % interval\n\n" + markdown_table(rows))
 
 
