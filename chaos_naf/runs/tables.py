@@ -16,7 +16,7 @@ The closed loops of :func:`~chaos_naf.ours.bank.bank_over_starts` and
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -62,19 +62,13 @@ def ranked(out: dict, held_starts: ArrayLike, score: ArrayLike | None = None) ->
     return np.lexsort((median_held_error(out, held_starts), -np.asarray(score, dtype=float).mean(axis=1)))
 
 
-class AffineFit(tuple):
-    """``(coefficients, r_squared, max_residual)``: ``coefficients`` is ``[c, w_1, ..., w_n]`` of
-    u ≈ c + wᵀs, ``r_squared`` the share of the input's variance the fit explains, ``max_residual``
-    the largest |u − fit| over the grid."""
+class AffineFit(NamedTuple):
+    """``coefficients`` is ``[c, w_1, ..., w_n]`` of u ≈ c + wᵀs, ``r_squared`` the share of the
+    input's variance the fit explains, ``max_residual`` the largest |u − fit| over the grid."""
 
-    __slots__ = ()
-
-    def __new__(cls, coefficients, r_squared, max_residual):
-        return super().__new__(cls, (coefficients, r_squared, max_residual))
-
-    coefficients = property(lambda self: self[0])
-    r_squared = property(lambda self: self[1])
-    max_residual = property(lambda self: self[2])
+    coefficients: np.ndarray
+    r_squared: float
+    max_residual: float
 
 
 def affine_fit(policy, grid: ArrayLike) -> AffineFit:
