@@ -24,6 +24,7 @@ from ..paper.region import RegionEstimate, estimate_fixed_points
 from .cache import cached_train
 from .memo import computation, compute_all, key_value, made_by_package
 from .store import CACHE_LOG, UncacheableSystem, fingerprint, warn
+from .tables import counted
 
 if TYPE_CHECKING:
     from ..paper.systems import ControlledMap
@@ -145,7 +146,7 @@ def _counted(kinds: list[str]) -> str:
     words = []
     for kind, n in counts.items():
         one, many = _KINDS.get(kind, (kind, kind))
-        words.append(f"{n} {one if n == 1 else many}")
+        words.append(counted(n, one, many))
     return ", ".join(words)
 
 

@@ -34,6 +34,7 @@ from ..ours.methods import METHOD_SETTINGS, METHODS, Config
 from ..paper.config import ENGINES
 from ..base.files import dumps_json
 from .publishing import RunFolderError, check_path_text
+from .tables import counted
 from .run_folder import TrainRequest, load_controllers, path_inside, read_summary, train_request
 
 __all__ = ["main", "build_parser"]
@@ -909,7 +910,7 @@ def _cmd_sweep(args) -> int:
     record = {"grid": {name: list(values) for name, values in grid.items()},
               "method": args.method or "paper", "system": points[0].system, "units": args.units,
               "period": args.period or 1}
-    print(f"sweep of {_counted(len(points), 'point')} of {_counted(len(seeds), 'learner')} into {args.out}",
+    print(f"sweep of {counted(len(points), 'point')} of {counted(len(seeds), 'learner')} into {args.out}",
           flush=True)
     rows = sweep.run_sweep(points, seeds, args.out, overwrite=args.overwrite, workers=args.workers,
                      ray_address=args.ray_address, cpus_per_point=args.ray_cpus,
@@ -917,12 +918,9 @@ def _cmd_sweep(args) -> int:
     resumed = sum(row["resumed"] for row in rows)
     print(sweep.markdown_table(rows), end="")
     print(f"wrote {', '.join(str(Path(args.out) / name) for name in sweep.SWEEP_FILES)} "
-          f"({_counted(len(rows), 'point')}" + (f", {resumed} read from their folders" if resumed else "") + ")")
+          f"({counted(len(rows), 'point')}" + (f", {resumed} read from their folders" if resumed else "") + ")")
     return 0
 
-
-def _counted(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 COMMANDS = {"estimate": _cmd_estimate, "train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot,

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
 from .publishing import RunFolderError
+from .tables import counted
 
 if TYPE_CHECKING:
     from ..ours.methods import Config
@@ -457,7 +458,7 @@ def write_tables(out: Path, rows: list[dict], seeds: list[int], record: dict) ->
             "seeds": seeds, "n_points": len(rows), "points": rows}
     write_text_atomically(out / "sweep.json", dumps_json(data, indent=2) + "\n")
     write_text_atomically(out / "sweep.csv", _csv_text(rows))
-    points = f"{len(rows)} point" + ("" if len(rows) == 1 else "s")
+    points = counted(len(rows), "point")
     write_text_atomically(out / "sweep.md", f"{points}, seeds {seeds[0]}..{seeds[-1]}; mean over "
                                             f"learners with its 99 % interval\n\n" + markdown_table(rows))
 

@@ -12,7 +12,8 @@ The closed loops of :func:`~chaos_naf.ours.bank.bank_over_starts` and
 * :func:`affine_fit` — the least-squares affine fit u ≈ c + wᵀs of a learned input over D′;
 * :func:`config_starts`, :func:`learner_loops` — the starts a configuration's behaviours start
   from, and each trained learner's greedy loop from them (the chapters' exercises);
-* :func:`number_cell`, :func:`interval_cell`, :func:`markdown_table` — how a table shows them.
+* :func:`number_cell`, :func:`interval_cell`, :func:`markdown_table` — how a table shows them;
+* :func:`counted` — a count with its noun in the right number ("1 point", "2 points").
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ if TYPE_CHECKING:
     from ..paper.systems import ControlledMap
 
 __all__ = ["HOLD_MOVE", "held", "median_where", "median_held_error", "ranked", "AffineFit", "affine_fit",
-           "config_starts", "learner_loops", "number_cell", "interval_cell", "markdown_table"]
+           "config_starts", "learner_loops", "number_cell", "interval_cell", "markdown_table", "counted"]
 
 #: A start is held when its loop's last step is shorter than this (and it ends inside D).
 HOLD_MOVE = 1e-6
@@ -144,3 +145,8 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[object]], alig
             raise ValueError(f"a row has {len(row)} cells for {len(header)} columns")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
+
+
+def counted(n: int, one: str, many: str | None = None) -> str:
+    """``n`` and its noun: ``one`` for 1, else ``many`` (default ``one + "s"``)."""
+    return f"{n} {one if n == 1 else (many or one + 's')}"
